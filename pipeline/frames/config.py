@@ -11,3 +11,49 @@ class FramesConfig:
 
     max_frames: int = 60
     """Target number of keyframes (0 = keep every frame that passes the sharpness test)."""
+
+    stride: int = 0
+    """Take every ``stride``-th frame before selection (0 = choose by motion and ``max_frames``)."""
+
+    max_size_px: int = 640
+    """Resize frames so that their longer side is at most this many pixels (0 = keep size)."""
+
+    min_sharpness_ratio: float = 0.35
+    """Drop frames whose sharpness (variance of the Laplacian inside the mask) is below this
+    fraction of the median sharpness of the surrounding frames (0 = keep all)."""
+
+    sharpness_window: int = 15
+    """Number of neighbouring frames (odd) over which the median sharpness is taken."""
+
+    min_motion_px: float = 0.15
+    """Drop frames that moved less than this mean absolute difference (grey levels of a 64 px
+    thumbnail) since the previous kept frame: a stationary scope adds nothing."""
+
+    name_format: str = "frame_{index:06d}"
+    """Names of frames read from a video (``index`` = 0-based frame number in the file);
+    frames read from a folder keep their file stem."""
+
+    detect_fov: bool = True
+    """Detect the circular field of view (dark border) when no mask image is given."""
+
+    fov_threshold: float = 20.0
+    """Grey level (0..255) below which a border-connected pixel of the mean frame is outside
+    the field of view."""
+
+    fov_erode_px: int = 3
+    """Erode the field-of-view mask by this many pixels (of the output size)."""
+
+    mask_specular: bool = True
+    """Mask specular highlights (bright, unsaturated blobs)."""
+
+    specular_value: float = 235.0
+    """Minimum brightness (HSV value, 0..255) of a specular pixel."""
+
+    specular_max_saturation: float = 40.0
+    """Maximum saturation (HSV, 0..255) of a specular pixel."""
+
+    specular_dilate_px: int = 4
+    """Dilate specular blobs by this many pixels (of the output size)."""
+
+    specular_min_area_px: int = 4
+    """Ignore specular blobs smaller than this many pixels (noise)."""

@@ -11,3 +11,33 @@ class ReportConfig:
 
     max_distance_mm: float = 5.0
     """Distances are capped at this value (mm) in coverage maps and colour scales."""
+
+    inlier_threshold_mm: float = 2.0
+    """A cloud point with |signed distance| at most this (mm) counts as an inlier."""
+
+    coverage_threshold_mm: float = 2.0
+    """A CT vertex with a reconstruction point within this distance (mm) counts as covered."""
+
+    histogram_bin_mm: float = 0.1
+    """Width (mm) of the signed-distance histogram bins over [-max_distance_mm, max_distance_mm]."""
+
+    html_max_faces: int = 100_000
+    """The CT mesh and the surface are decimated to at most this many triangles in report.html."""
+
+    html_max_points: int = 50_000
+    """The cloud is subsampled (uniformly at random, fixed seed) to at most this many points in report.html."""
+
+    png_views: int = 3
+    """Number of viewpoints rendered off-screen for the PNG distance colour maps."""
+
+    png_size_px: int = 900
+    """Width and height (pixels) of each PNG rendering."""
+
+    png_max_faces: int = 20_000
+    """The meshes are decimated to at most this many triangles for the PNG renderings."""
+
+    png_max_points: int = 30_000
+    """The cloud is subsampled to at most this many points for the PNG renderings."""
+
+    seed: int = 0
+    """Seed of the subsampling, so reports of the same inputs are identical."""

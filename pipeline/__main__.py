@@ -1,0 +1,5 @@
+"""``python -m pipeline`` runs the ``endorecon`` command."""
+
+from pipeline.cli import entrypoint
+
+entrypoint()

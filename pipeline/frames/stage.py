@@ -1,0 +1,484 @@
+"""Frames stage: keyframes, masks and undistorted PINHOLE intrinsics from a video or a folder.
+
+Pipeline per run:
+
+1. read the source (mp4/avi/mkv/... through OpenCV, or a folder of images, sorted by name);
+2. score each frame: sharpness (variance of the Laplacian inside the field of view) and
+   motion (mean absolute difference of a 64 px grey thumbnail to the previous frame);
+3. drop blurred frames (sharpness below ``min_sharpness_ratio`` x the local median) and
+   stationary ones, then keep ``max_frames`` frames spread evenly along the cumulative motion
+   (the sharpest frame of each motion bin), or every ``stride``-th frame;
+4. undistort (OPENCV / OPENCV_FISHEYE) and resize; the output camera is PINHOLE;
+5. masks: a given mask image, or the detected circular field of view, minus dilated
+   specular highlights; 255 = valid pixel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from pipeline.camera import Intrinsics, load_intrinsics, save_intrinsics
+from pipeline.errors import InputError
+from pipeline.frames.config import FramesConfig
+from pipeline.io_utils import atomic_dir, write_json
+from pipeline.log import get_logger, progress
+
+log = get_logger(__name__)
+
+VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov", ".m4v", ".mpg", ".mpeg", ".wmv", ".webm"}
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
+THUMB_PX = 64
+
+
+@dataclass
+class FramesResult:
+    """Outputs of the frames stage."""
+
+    images_dir: Path
+    masks_dir: Path
+    camera_path: Path
+    summary_path: Path
+    names: list[str] = field(default_factory=list)
+    num_source_frames: int = 0
+    width: int = 0
+    height: int = 0
+
+
+# ----------------------------------------------------------------------------------------------
+# reading
+# ----------------------------------------------------------------------------------------------
+
+
+class FrameSource:
+    """Random-ish access to the frames of a video file or an image folder (BGR uint8)."""
+
+    def __init__(self, source: Path, name_format: str = "frame_{index:06d}"):
+        source = Path(source)
+        if not source.exists():
+            raise InputError(f"source {source} not found; pass a video file or a folder of images")
+        self.source = source
+        self.is_video = source.is_file()
+        if self.is_video:
+            if source.suffix.lower() not in VIDEO_SUFFIXES:
+                raise InputError(
+                    f"source {source}: unknown video type {source.suffix!r}; use one of "
+                    f"{', '.join(sorted(VIDEO_SUFFIXES))} or a folder of images"
+                )
+            cap = cv2.VideoCapture(str(source))
+            if not cap.isOpened():
+                raise InputError(f"cannot open video {source}; is it a valid, complete file?")
+            n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+            cap.release()
+            self.paths: list[Path] = []
+            self._count_hint = n
+            try:
+                self.names_fmt = name_format
+                name_format.format(index=0)
+            except (KeyError, IndexError, ValueError) as exc:
+                raise InputError(f"frames.name_format {name_format!r} must use only {{index}}") from exc
+        else:
+            imgs = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+            # a mask image kept beside the frames (e.g. ``undistorted_mask.bmp``) is not a frame
+            skipped = [p.name for p in imgs if "mask" in p.stem.lower()]
+            if skipped:
+                log.info("ignoring %s in %s (mask images, not frames)", ", ".join(skipped), source)
+            self.paths = [p for p in imgs if "mask" not in p.stem.lower()]
+            stems = [p.stem for p in self.paths]
+            dup = sorted({s for s in stems if stems.count(s) > 1})
+            if dup:
+                raise InputError(f"folder {source} holds several images named {dup[0]}.*; keep one file per frame")
+            if not self.paths:
+                raise InputError(
+                    f"folder {source} holds no images ({', '.join(sorted(IMAGE_SUFFIXES))}); "
+                    "pass a video file or a folder of frames"
+                )
+
+    def name(self, index: int) -> str:
+        if self.is_video:
+            return self.names_fmt.format(index=index)
+        return self.paths[index].stem
+
+    def iterate(self, wanted: set[int] | None = None) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(index, bgr)`` for all frames (or only those in ``wanted``), in order."""
+        if not self.is_video:
+            for i, p in enumerate(self.paths):
+                if wanted is not None and i not in wanted:
+                    continue
+                img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+                if img is None:
+                    raise InputError(f"cannot read image {p}; is it a valid image file?")
+                yield i, img
+            return
+        cap = cv2.VideoCapture(str(self.source))
+        try:
+            last = max(wanted) if wanted else None
+            i = 0
+            while True:
+                if wanted is not None and i not in wanted:
+                    if last is not None and i > last:
+                        break
+                    if not cap.grab():
+                        break
+                    i += 1
+                    continue
+                ok, img = cap.read()
+                if not ok:
+                    break
+                yield i, img
+                i += 1
+        finally:
+            cap.release()
+
+
+# ----------------------------------------------------------------------------------------------
+# image measures
+# ----------------------------------------------------------------------------------------------
+
+
+def sharpness(gray: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Variance of the Laplacian of a grey image (optionally inside ``mask`` > 0).
+
+    Args:
+        gray: (H, W) uint8 or float image.
+        mask: optional (H, W) mask; pixels whose 3x3 neighbourhood leaves the mask are ignored.
+    """
+    lap = cv2.Laplacian(gray.astype(np.float32), cv2.CV_32F, ksize=3)
+    if mask is not None:
+        inner = cv2.erode((mask > 0).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        vals = lap[inner]
+        if vals.size < 16:
+            return 0.0
+        return float(vals.var())
+    return float(lap.var())
+
+
+def detect_fov_mask(mean_gray: np.ndarray, threshold: float = 20.0) -> np.ndarray:
+    """Field of view of an endoscope from a (temporal mean) grey frame; bool (H, W).
+
+    Dark pixels connected to the image border are outside; the valid region is the convex hull
+    of the largest remaining component, so dark lumen in the middle stays inside. An image
+    without a dark border gives an all-true mask.
+    """
+    h, w = mean_gray.shape
+    dark = (mean_gray < threshold).astype(np.uint8)
+    n, labels = cv2.connectedComponents(dark, connectivity=4)
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    outside = np.isin(labels, border[border > 0]) & (dark > 0)
+    inside = (~outside).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(inside, connectivity=4)
+    if n <= 1:
+        return np.zeros((h, w), bool)
+    biggest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    comp = (labels == biggest).astype(np.uint8)
+    contours, _ = cv2.findContours(comp, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    hull = cv2.convexHull(np.concatenate(contours))
+    out = np.zeros((h, w), np.uint8)
+    cv2.fillConvexPoly(out, hull, 1)
+    return out > 0
+
+
+def specular_mask(
+    bgr: np.ndarray, value: float = 235.0, max_saturation: float = 40.0, dilate_px: int = 4, min_area_px: int = 4
+) -> np.ndarray:
+    """Specular highlights: bright, unsaturated blobs, dilated; bool (H, W), True = highlight."""
+    hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
+    spec = ((hsv[..., 2] >= value) & (hsv[..., 1] <= max_saturation)).astype(np.uint8)
+    if min_area_px > 1 and spec.any():
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(spec, connectivity=8)
+        keep = np.zeros(n, bool)
+        keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area_px
+        spec = keep[labels].astype(np.uint8)
+    if dilate_px > 0 and spec.any():
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1, 2 * dilate_px + 1))
+        spec = cv2.dilate(spec, k)
+    return spec > 0
+
+
+def select_keyframes(
+    sharp: np.ndarray, motion: np.ndarray, cfg: FramesConfig
+) -> tuple[list[int], dict[int, str]]:
+    """Indices of the keyframes and, for the rest, why they were dropped.
+
+    Args:
+        sharp: (N,) sharpness per frame.
+        motion: (N,) motion to the previous frame (motion[0] is ignored).
+    """
+    n = len(sharp)
+    dropped: dict[int, str] = {}
+    cand = list(range(n))
+    if cfg.stride > 1:
+        for i in cand:
+            if i % cfg.stride:
+                dropped[i] = f"stride {cfg.stride}"
+        cand = [i for i in cand if i % cfg.stride == 0]
+    if cfg.min_sharpness_ratio > 0 and len(cand) > 2:
+        half = max(1, cfg.sharpness_window // 2)
+        s = sharp[cand]
+        keep = []
+        for j, i in enumerate(cand):
+            local = np.median(s[max(0, j - half) : j + half + 1])
+            if s[j] < cfg.min_sharpness_ratio * local:
+                dropped[i] = f"blurred (sharpness {s[j]:.1f} < {cfg.min_sharpness_ratio} x local median {local:.1f})"
+            else:
+                keep.append(i)
+        cand = keep
+    if cfg.min_motion_px > 0 and len(cand) > 1:
+        cum = np.concatenate([[0.0], np.cumsum(motion[1:])])
+        keep = [cand[0]]
+        for i in cand[1:]:
+            # motion accumulated since the last kept frame (sum of consecutive differences)
+            moved = cum[i] - cum[keep[-1]]
+            if moved < cfg.min_motion_px:
+                dropped[i] = f"no motion ({moved:.2f} < {cfg.min_motion_px} grey levels since {keep[-1]})"
+            else:
+                keep.append(i)
+        cand = keep
+    if cfg.max_frames > 0 and len(cand) > cfg.max_frames and cfg.stride <= 1:
+        cum = np.concatenate([[0.0], np.cumsum(motion[1:])])
+        c = cum[cand]
+        edges = np.linspace(c[0], c[-1] + 1e-9, cfg.max_frames + 1)
+        chosen = []
+        for b in range(cfg.max_frames):
+            in_bin = [i for i, ci in zip(cand, c) if edges[b] <= ci < edges[b + 1]]
+            if in_bin:
+                chosen.append(max(in_bin, key=lambda i: sharp[i]))
+        chosen_set = set(chosen)
+        for i in cand:
+            if i not in chosen_set:
+                dropped[i] = "not the sharpest of its motion bin"
+        cand = sorted(chosen_set)
+    elif cfg.max_frames > 0 and len(cand) > cfg.max_frames:
+        for i in cand[cfg.max_frames :]:
+            dropped[i] = f"beyond max_frames {cfg.max_frames}"
+        cand = cand[: cfg.max_frames]
+    return cand, dropped
+
+
+# ----------------------------------------------------------------------------------------------
+# geometry
+# ----------------------------------------------------------------------------------------------
+
+
+def output_size(width: int, height: int, max_size_px: int) -> tuple[int, int]:
+    """Output (width, height) with the longer side at most ``max_size_px`` (0 = unchanged)."""
+    if max_size_px <= 0 or max(width, height) <= max_size_px:
+        return width, height
+    s = max_size_px / max(width, height)
+    return max(1, int(round(width * s))), max(1, int(round(height * s)))
+
+
+class Undistorter:
+    """Undistort and resize frames of one calibrated camera into a PINHOLE camera."""
+
+    def __init__(self, intr: Intrinsics, out_w: int, out_h: int):
+        self.src = intr
+        self.out = Intrinsics("PINHOLE", intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy).scaled(out_w, out_h)
+        self.maps = None
+        if intr.is_distorted:
+            K = intr.K
+            Knew = self.out.K
+            if intr.model == "OPENCV_FISHEYE":
+                D = np.array(intr.dist[:4], np.float64)
+                m1, m2 = cv2.fisheye.initUndistortRectifyMap(K, D, np.eye(3), Knew, (out_w, out_h), cv2.CV_32FC1)
+            else:
+                D = np.array(intr.dist, np.float64)
+                m1, m2 = cv2.initUndistortRectifyMap(K, D, np.eye(3), Knew, (out_w, out_h), cv2.CV_32FC1)
+            self.maps = (m1, m2)
+
+    def image(self, bgr: np.ndarray) -> np.ndarray:
+        if self.maps is not None:
+            return cv2.remap(bgr, *self.maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        if (bgr.shape[1], bgr.shape[0]) != (self.out.width, self.out.height):
+            return cv2.resize(bgr, (self.out.width, self.out.height), interpolation=cv2.INTER_AREA)
+        return bgr
+
+    def mask(self, mask: np.ndarray) -> np.ndarray:
+        """Bool mask in source pixels -> bool mask in output pixels (outside the source = False)."""
+        m = mask.astype(np.uint8) * 255
+        if self.maps is not None:
+            out = cv2.remap(m, *self.maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        elif (m.shape[1], m.shape[0]) != (self.out.width, self.out.height):
+            out = cv2.resize(m, (self.out.width, self.out.height), interpolation=cv2.INTER_AREA)
+        else:
+            out = m
+        return out >= 250
+
+
+def load_mask_image(path: Path, width: int, height: int) -> np.ndarray:
+    """A mask image (non-zero = valid) resized to ``width`` x ``height``; bool."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"mask file {path} not found; pass --mask FILE with a valid-pixel image")
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        raise InputError(f"cannot read mask image {path}; use a PNG/BMP with 0 = invalid")
+    if (m.shape[1], m.shape[0]) != (width, height):
+        if abs(m.shape[1] / m.shape[0] - width / height) > 0.01:
+            raise InputError(
+                f"mask {path} is {m.shape[1]}x{m.shape[0]} but the frames are {width}x{height} (another aspect ratio)"
+            )
+        m = cv2.resize(m, (width, height), interpolation=cv2.INTER_NEAREST)
+    valid = m > 127
+    if valid.mean() < 0.01:
+        raise InputError(f"mask {path} marks almost no pixel valid (<1 %); 255 (white) = valid")
+    return valid
+
+
+# ----------------------------------------------------------------------------------------------
+# stage
+# ----------------------------------------------------------------------------------------------
+
+
+def run(cfg: FramesConfig, *, source: Path, intrinsics: Path, out_dir: Path, mask: Path | None = None) -> FramesResult:
+    """Choose keyframes of ``source`` and write undistorted images, masks and the camera.
+
+    Args:
+        cfg: stage configuration.
+        source: video file or folder of images.
+        intrinsics: calibration YAML (see :mod:`pipeline.camera`), in pixels of its width/height.
+        out_dir: stage folder; receives ``images/``, ``masks/``, ``camera.yaml``, ``frames.json``.
+        mask: optional fixed mask image (non-zero = valid) in source pixels.
+
+    Returns:
+        :class:`FramesResult`.
+
+    Raises:
+        InputError: unreadable source, bad calibration or mask.
+    """
+    out_dir = Path(out_dir)
+    intr = load_intrinsics(intrinsics)
+    src = FrameSource(Path(source), cfg.name_format)
+
+    # pass 1: sharpness, motion, mean frame
+    sharp, motion = [], []
+    prev = None
+    mean_acc = None
+    n_mean = 0
+    width = height = None
+    fixed_mask_src = None
+    total = None if src.is_video else len(src.paths)
+    for i, bgr in progress(src.iterate(), total=total, desc="scoring frames"):
+        if width is None:
+            height, width = bgr.shape[:2]
+            if mask is not None:
+                fixed_mask_src = load_mask_image(Path(mask), width, height)
+        elif bgr.shape[:2] != (height, width):
+            raise InputError(f"{src.source}: frame {src.name(i)} is {bgr.shape[1]}x{bgr.shape[0]}, not {width}x{height}")
+        gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+        small = cv2.resize(gray, output_size(width, height, 480), interpolation=cv2.INTER_AREA)
+        m_small = None
+        if fixed_mask_src is not None:
+            m_small = cv2.resize(fixed_mask_src.astype(np.uint8), small.shape[::-1], interpolation=cv2.INTER_NEAREST)
+        sharp.append(sharpness(small, m_small))
+        thumb = cv2.resize(gray, (THUMB_PX, max(1, round(THUMB_PX * height / width))), interpolation=cv2.INTER_AREA).astype(np.float32)
+        motion.append(0.0 if prev is None else float(np.mean(np.abs(thumb - prev))))
+        prev = thumb
+        if mean_acc is None:
+            mean_acc = small.astype(np.float64)
+        else:
+            mean_acc += small
+        n_mean += 1
+    if not sharp:
+        raise InputError(f"no frame could be read from {src.source}; is the video empty or corrupt?")
+    sharp_a, motion_a = np.array(sharp), np.array(motion)
+    n_src = len(sharp)
+    if np.all(sharp_a < 1e-3):
+        raise InputError(f"{src.source}: every frame is flat (no texture at all); is the video black?")
+
+    # calibration vs frame size
+    if (intr.width, intr.height) != (width, height):
+        if abs(intr.width / intr.height - width / height) > 0.01:
+            raise InputError(
+                f"intrinsics {intrinsics} are for {intr.width}x{intr.height} but the frames are "
+                f"{width}x{height} (another aspect ratio); calibrate at the video's resolution"
+            )
+        log.info("scaling intrinsics from %dx%d to the frame size %dx%d", intr.width, intr.height, width, height)
+        intr = intr.scaled(width, height)
+    out_w, out_h = output_size(width, height, cfg.max_size_px)
+    und = Undistorter(intr, out_w, out_h)
+
+    # field of view
+    if fixed_mask_src is not None:
+        fov_src = fixed_mask_src
+        fov_how = f"mask image {mask}"
+    elif cfg.detect_fov:
+        mean_small = (mean_acc / n_mean).astype(np.float32)
+        fov_small = detect_fov_mask(mean_small, cfg.fov_threshold)
+        fov_src = cv2.resize(fov_small.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST) > 0
+        fov_how = "detected (dark border)"
+        if fov_src.mean() < 0.05:
+            raise InputError(f"{src.source}: field-of-view detection found no bright region; pass --mask FILE")
+    else:
+        fov_src = np.ones((height, width), bool)
+        fov_how = "whole image"
+    fov = und.mask(fov_src)
+    if cfg.fov_erode_px > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.fov_erode_px + 1,) * 2)
+        fov = cv2.erode(fov.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
+
+    keep, dropped = select_keyframes(sharp_a, motion_a, cfg)
+    if not keep:
+        raise InputError(f"{src.source}: no keyframe survived selection; lower frames.min_sharpness_ratio")
+    log.info("frames: %d keyframes of %d source frames (%s field of view)", len(keep), n_src, fov_how)
+
+    # pass 2: write keyframes
+    out_dir.mkdir(parents=True, exist_ok=True)
+    records = []
+    names = []
+    with atomic_dir(out_dir / "images") as img_tmp, atomic_dir(out_dir / "masks") as mask_tmp:
+        for i, bgr in progress(src.iterate(set(keep)), total=len(keep), desc="writing keyframes"):
+            name = src.name(i)
+            img = und.image(bgr)
+            valid = fov.copy()
+            spec_frac = 0.0
+            if cfg.mask_specular:
+                spec = specular_mask(img, cfg.specular_value, cfg.specular_max_saturation, cfg.specular_dilate_px, cfg.specular_min_area_px)
+                spec_frac = float((spec & fov).sum() / max(1, fov.sum()))
+                valid &= ~spec
+            if not cv2.imwrite(str(img_tmp / f"{name}.png"), img):
+                raise InputError(f"cannot write {img_tmp / name}.png")
+            cv2.imwrite(str(mask_tmp / f"{name}.png"), valid.astype(np.uint8) * 255)
+            names.append(name)
+            records.append(
+                {
+                    "name": name,
+                    "source_index": i,
+                    "sharpness": sharp_a[i],
+                    "motion": motion_a[i],
+                    "valid_fraction": float(valid.mean()),
+                    "specular_fraction": spec_frac,
+                }
+            )
+        if len(names) != len(keep):
+            raise InputError(f"{src.source}: only {len(names)} of {len(keep)} selected frames could be read back")
+    camera_path = save_intrinsics(out_dir / "camera.yaml", und.out)
+    summary = {
+        "source": str(src.source),
+        "source_kind": "video" if src.is_video else "folder",
+        "num_source_frames": n_src,
+        "num_keyframes": len(names),
+        "width": out_w,
+        "height": out_h,
+        "input_camera": intr.to_dict(),
+        "undistorted": intr.is_distorted,
+        "fov": fov_how,
+        "fov_fraction": float(fov.mean()),
+        "frames": records,
+        "dropped": {src.name(i): r for i, r in sorted(dropped.items())},
+    }
+    summary_path = write_json(out_dir / "frames.json", summary)
+    return FramesResult(
+        images_dir=out_dir / "images",
+        masks_dir=out_dir / "masks",
+        camera_path=camera_path,
+        summary_path=summary_path,
+        names=names,
+        num_source_frames=n_src,
+        width=out_w,
+        height=out_h,
+    )

@@ -1,0 +1,220 @@
+"""The driver: runs any subset of the stages in order, skipping what is already done.
+
+Stages share only files at fixed paths in the run folder (``frames/``, ``sfm/``, ``dense/``,
+``ct/``, ``register/``, ``report/``); each stage's fingerprint covers its config section, the
+hashes of its external inputs and the fingerprints of the stages it reads from, so a changed
+config or input reruns exactly what depends on it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from pipeline.config import Config, dump_yaml, to_dict
+from pipeline.errors import InputError, UserError
+from pipeline.io_utils import read_json
+from pipeline.log import get_logger
+from pipeline.runfolder import RunFolder, clean_stale_temporaries, fingerprint
+
+log = get_logger(__name__)
+
+STAGES = ("frames", "sfm", "dense", "ct", "register", "evaluate", "report")
+
+
+@dataclass
+class Inputs:
+    """External inputs of a pipeline run."""
+
+    source: Path | None = None
+    """Video file or folder of images."""
+    intrinsics: Path | None = None
+    """Calibration YAML (see :mod:`pipeline.camera`)."""
+    mask: Path | None = None
+    """Optional fixed field-of-view mask image."""
+    ct: list[Path] = field(default_factory=list)
+    """CT mesh file(s) or a CT volume (file, or DICOM folder); empty = no registration."""
+    ground_truth: Path | None = None
+    """A phantom folder whose ground truth is used to measure accuracy (optional)."""
+
+
+@dataclass
+class StageSpec:
+    name: str
+    upstream: tuple[str, ...]
+    inputs: Callable[[Inputs], dict[str, Path]]
+    section: Callable[[Config], Any]
+    required: tuple[str, ...]
+    call: Callable[[Config, Inputs, RunFolder, Path], Any]
+    enabled: Callable[[Inputs], bool] = lambda inp: True
+
+
+def _frames(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
+    from pipeline import frames
+
+    return frames.run(cfg.frames, source=inp.source, intrinsics=inp.intrinsics, mask=inp.mask, out_dir=out)
+
+
+def _sfm(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
+    from pipeline import sfm
+
+    return sfm.run(cfg.sfm, frames_dir=rf.stage_dir("frames"), out_dir=out)
+
+
+def _dense(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
+    from pipeline import dense
+
+    return dense.run(cfg.dense, frames_dir=rf.stage_dir("frames"), sfm_dir=rf.stage_dir("sfm"), out_dir=out)
+
+
+def _ct(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
+    from pipeline import ct
+
+    source = inp.ct[0] if len(inp.ct) == 1 else list(inp.ct)
+    return ct.run(cfg.ct, source=source, out_dir=out)
+
+
+def _register(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
+    from pipeline import register
+
+    return register.run(
+        cfg.register, cloud=rf.stage_dir("dense") / "cloud.ply", ct_mesh=rf.stage_dir("ct") / "ct_mesh.ply", out_dir=out
+    )
+
+
+def _evaluate(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
+    from pipeline import evaluate
+
+    return evaluate.run(run_dir=rf.root, ground_truth=inp.ground_truth, out_dir=out)
+
+
+def _report(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
+    from pipeline import report
+
+    has_ct = bool(inp.ct)
+    extra: dict[str, Any] = {"stages": {s: (rf.record(s).summary if rf.record(s) else None) for s in STAGES[:-1]}}
+    if inp.ground_truth is not None:
+        extra["ground_truth"] = read_json(rf.stage_dir("evaluate") / "evaluate.json")
+    surface = rf.stage_dir("dense") / "surface.ply"
+    return report.run(
+        cfg.report,
+        out_dir=out,
+        cloud=rf.stage_dir("dense") / "cloud.ply",
+        ct_mesh=rf.stage_dir("ct") / "ct_mesh.ply" if has_ct else None,
+        registration=rf.stage_dir("register") / "registration.json" if has_ct else None,
+        surface=surface if surface.exists() else None,
+        cameras=rf.stage_dir("sfm") / "cameras.json",
+        extra_metrics=extra,
+    )
+
+
+def _opt(path: Path | None) -> dict[str, Path]:
+    return {} if path is None else {"path": path}
+
+
+SPECS: dict[str, StageSpec] = {
+    s.name: s
+    for s in (
+        StageSpec("frames", (), lambda i: {"source": i.source, "intrinsics": i.intrinsics, **({"mask": i.mask} if i.mask else {})},
+                  lambda c: to_dict(c.frames), ("frames.json", "camera.yaml"), _frames),
+        StageSpec("sfm", ("frames",), lambda i: {}, lambda c: to_dict(c.sfm), ("cameras.json", "sfm.json"), _sfm),
+        StageSpec("dense", ("frames", "sfm"), lambda i: {}, lambda c: to_dict(c.dense), ("cloud.ply", "dense.json"), _dense),
+        StageSpec("ct", (), lambda i: {f"ct{k}": p for k, p in enumerate(i.ct)}, lambda c: to_dict(c.ct),
+                  ("ct_mesh.ply", "ct.json"), _ct, enabled=lambda i: bool(i.ct)),
+        StageSpec("register", ("dense", "ct"), lambda i: {}, lambda c: {**to_dict(c.register), "seed": c.run.seed},
+                  ("registration.json", "register.json"), _register, enabled=lambda i: bool(i.ct)),
+        StageSpec("evaluate", ("sfm", "dense", "ct", "register"), lambda i: {"ground_truth": i.ground_truth},
+                  lambda c: {}, ("evaluate.json",), _evaluate, enabled=lambda i: i.ground_truth is not None),
+        StageSpec("report", ("sfm", "dense", "ct", "register", "evaluate"), lambda i: {}, lambda c: to_dict(c.report),
+                  ("report.html", "metrics.json"), _report),
+    )
+}
+
+
+@dataclass
+class PipelineResult:
+    """What a pipeline run did."""
+
+    run_dir: Path
+    ran: list[str]
+    skipped: list[str]
+    seconds: dict[str, float]
+    summaries: dict[str, dict]
+
+    @property
+    def report_html(self) -> Path:
+        return self.run_dir / "report" / "report.html"
+
+
+def _check_inputs(inp: Inputs, stages: list[str]) -> None:
+    for key, path in (("video or image folder", inp.source), ("intrinsics", inp.intrinsics), ("mask", inp.mask),
+                      ("ground truth folder", inp.ground_truth)):
+        if path is not None and not Path(path).exists():
+            raise InputError(f"{key} {path} not found; check the path")
+    for path in inp.ct:
+        if not Path(path).exists():
+            raise InputError(f"CT {path} not found; pass a mesh (STL/PLY/OBJ/VTK) or a volume (NIfTI/NRRD/MHA/DICOM folder)")
+    if "frames" in stages and (inp.source is None or inp.intrinsics is None):
+        raise UserError("the frames stage needs a video (or image folder) and --intrinsics calib.yaml")
+
+
+def run_pipeline(
+    cfg: Config,
+    inputs: Inputs,
+    run_dir: Path,
+    *,
+    stages: list[str] | None = None,
+    force: list[str] | None = None,
+) -> PipelineResult:
+    """Run ``stages`` (default: all that the inputs enable) in order into ``run_dir``.
+
+    A stage whose fingerprint matches a finished record is skipped. ``force`` reruns the named
+    stages and every enabled stage after them.
+    """
+    wanted = [s for s in (stages or STAGES) if SPECS[s].enabled(inputs)]
+    unknown = [s for s in (force or []) if s not in STAGES]
+    if unknown:
+        raise UserError(f"--force {unknown[0]}: unknown stage; stages are {', '.join(STAGES)}")
+    _check_inputs(inputs, wanted)
+    rf = RunFolder(run_dir)
+    clean_stale_temporaries(rf.root)
+    rf.save_config(dump_yaml(cfg))
+    forced: set[str] = set()
+    if force:
+        first = min(STAGES.index(s) for s in force)
+        forced = set(STAGES[first:])
+    fps: dict[str, str] = {}
+    ran, skipped, seconds, summaries = [], [], {}, {}
+    log.info("run folder %s: stages %s", rf.root, " -> ".join(wanted))
+    for name in STAGES:
+        spec = SPECS[name]
+        if not spec.enabled(inputs):
+            continue
+        ext = {k: rf.hash_input(f"{name}.{k}", p) for k, p in spec.inputs(inputs).items() if p is not None}
+        up = {u: fps[u] for u in spec.upstream if u in fps}
+        fp = fingerprint(spec.section(cfg), ext, up)
+        fps[name] = fp
+        if name not in wanted:
+            continue
+        if name not in forced and rf.is_done(name, fp, spec.required):
+            log.info("%-8s up to date, skipped", name)
+            skipped.append(name)
+            summaries[name] = rf.record(name).summary or {}
+            continue
+        for u in spec.upstream:
+            if SPECS[u].enabled(inputs) and not rf.is_done(u, fps[u], SPECS[u].required):
+                raise UserError(f"stage {name} needs stage {u} finished first in {rf.root}; run it (or the whole pipeline)")
+        log.info("%-8s running", name)
+        t0 = time.perf_counter()
+        with rf.stage(name, fp) as ctx:
+            spec.call(cfg, inputs, rf, ctx.tmp_dir)
+            summary_file = ctx.tmp_dir / f"{name}.json"
+            ctx.summary = read_json(summary_file) if summary_file.exists() else {}
+        seconds[name] = time.perf_counter() - t0
+        summaries[name] = ctx.summary
+        ran.append(name)
+        log.info("%-8s done in %.1f s", name, seconds[name])
+    return PipelineResult(rf.root, ran, skipped, seconds, summaries)

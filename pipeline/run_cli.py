@@ -1,0 +1,69 @@
+"""``endorecon run``: the whole pipeline on a video, optionally registered to a CT."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "run frames -> sfm -> dense -> ct -> register -> report on a video (or image folder)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("source", type=Path, metavar="VIDEO_OR_FOLDER", help="endoscope video (mp4/avi/mkv) or a folder of images")
+    p.add_argument("--intrinsics", type=Path, required=True, metavar="calib.yaml", help="camera calibration YAML")
+    p.add_argument("--ct", type=Path, action="append", default=[], metavar="CT",
+                   help="CT mesh (STL/PLY/OBJ/VTK) or volume (NIfTI/NRRD/MHA/DICOM folder); repeat to merge meshes; "
+                        "omit to stop after the reconstruction")
+    p.add_argument("--units", choices=("mm", "cm", "m"), help="units of a CT mesh (default: ct.units, mm)")
+    p.add_argument("--mask", type=Path, help="fixed field-of-view mask image (white = valid)")
+    p.add_argument("--ground-truth", type=Path, metavar="PHANTOM_DIR", help="phantom folder: measure accuracy against its ground truth")
+    p.add_argument("--out", type=Path, required=True, metavar="runs/NAME", help="run folder (created; a rerun resumes)")
+    p.add_argument("--force", action="append", default=[], metavar="STAGE", help="rerun STAGE and what follows (repeatable)")
+
+
+def summarise(result, log) -> None:
+    """Log the short end-of-run summary: frames, points, scale, residuals, report path."""
+    s = result.summaries
+    lines = []
+    fr, sf, de = s.get("frames") or {}, s.get("sfm") or {}, s.get("dense") or {}
+    if sf:
+        lines.append(f"frames: {sf.get('registered', '?')}/{sf.get('total', fr.get('selected', '?'))} registered")
+    if de:
+        lines.append(f"dense points: {de.get('points', de.get('n_points', '?'))}")
+    rg = s.get("register") or {}
+    if rg:
+        ok = "ok" if rg.get("success") else "FAILED"
+        lines.append(f"registration {ok}: scale {rg.get('scale', float('nan')):.4g}, rms {rg.get('rms_mm', float('nan')):.3f} mm, "
+                     f"inliers {100 * rg.get('inlier_fraction', 0):.1f} %")
+    rp = s.get("report") or {}
+    for key in ("median_abs_mm", "p95_abs_mm"):
+        if key in rp:
+            lines.append(f"{key}: {rp[key]:.3f}")
+    ev = s.get("evaluate") or {}
+    for key in ("camera_centre_rms_mm", "median_abs_distance_to_truth_mm"):
+        if key in ev:
+            lines.append(f"ground truth {key}: {ev[key]:.3f}")
+    for name, sec in result.seconds.items():
+        lines.append(f"{name}: {sec:.1f} s")
+    for line in lines:
+        log.info(line)
+    log.info("report: %s", result.report_html)
+
+
+def main(args: argparse.Namespace, cfg) -> int:
+    from pipeline.log import get_logger
+    from pipeline.orchestrate import Inputs, run_pipeline
+
+    log = get_logger("pipeline.run")
+    if args.units:
+        from pipeline.config import apply_overrides
+
+        cfg = apply_overrides(cfg, [f"ct.units={args.units}"])
+    inputs = Inputs(source=args.source, intrinsics=args.intrinsics, mask=args.mask, ct=list(args.ct), ground_truth=args.ground_truth)
+    result = run_pipeline(cfg, inputs, args.out, force=args.force)
+    summarise(result, log)
+    rg = result.summaries.get("register") or {}
+    if args.ct and not rg.get("success", False):
+        log.error("registration failed (%s); the report shows the unregistered result", rg.get("failure_reason", "see registration.json"))
+        return 3
+    return 0

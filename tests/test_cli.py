@@ -1,0 +1,78 @@
+"""CLI skeleton: help, version, config handling and the one-line error path (exit 2)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from pipeline import __version__
+from pipeline.cli import main
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "pipeline", *args], capture_output=True, text=True, timeout=120)
+
+
+def test_help_and_version(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert __version__ in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    assert "COMMAND" in capsys.readouterr().out
+
+
+def test_no_command_is_exit_2(capsys):
+    assert main([]) == 2
+
+
+def test_unknown_command_one_line_exit_2():
+    proc = run_cli("frobnicate")
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "invalid choice" in lines[0] and "--help" in lines[0]
+    assert "Traceback" not in proc.stderr
+
+
+def test_bad_config_key_one_line_exit_2():
+    proc = run_cli("config", "--set", "register.nope=1")
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "register.nope" in lines[0]
+
+
+def test_missing_config_file_one_line(tmp_path):
+    proc = run_cli("--config", str(tmp_path / "none.yaml"), "config")
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and "none.yaml" in proc.stderr
+
+
+def test_global_options_after_subcommand(capsys):
+    assert main(["config", "--set", "run.seed=42"]) == 0
+    assert "seed: 42" in capsys.readouterr().out
+
+
+def test_config_defaults_command(capsys):
+    from pipeline.config import defaults_yaml
+
+    assert main(["config", "--defaults"]) == 0
+    assert capsys.readouterr().out == defaults_yaml()
+
+
+def test_missing_input_file_is_one_line(tmp_path):
+    proc = run_cli("run", str(tmp_path / "nope.mp4"), "--intrinsics", str(tmp_path / "c.yaml"), "--out", str(tmp_path / "r"))
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "nope.mp4" in lines[0] and "not found" in lines[0]
+
+
+def test_all_commands_registered(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    for name in ("run", "demo", "phantom", "reconstruct", "ct-mesh", "register", "errormap", "config"):
+        assert name in out, f"sub-command {name} missing from --help"
