@@ -252,9 +252,9 @@ def read_yaml(path: str | Path) -> dict:
     return data
 
 
-def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> Config:
-    """Defaults, then the YAML file at ``path`` (partial is fine), then ``key=value`` overrides."""
-    data: dict = {}
+def load_config(path: str | Path | None = None, overrides: Iterable[str] = (), base: dict | None = None) -> Config:
+    """Defaults, then ``base`` (a preset), the YAML file at ``path`` (partial is fine), then ``key=value`` overrides."""
+    data: dict = dict(base or {})
     if path is not None:
         data = merge(data, read_yaml(path))
     for item in overrides:

@@ -11,3 +11,71 @@ class DenseConfig:
 
     backend: str = "auto"
     """'auto' (COLMAP PatchMatch where pycolmap has CUDA, else torch plane sweep), 'colmap' or 'torch'."""
+
+    preset: str = "quality"
+    """'quality' or 'fast' (half resolution, fewer hypotheses); explicit values below win
+    only when ``preset`` is 'custom'."""
+
+    max_image_size_px: int = 320
+    """Longer side of the images the plane sweep works on (pixels)."""
+
+    num_hypotheses: int = 64
+    """Inverse-depth planes of the coarse sweep."""
+
+    num_refine_hypotheses: int = 8
+    """Per-pixel inverse-depth hypotheses of the refinement sweep (0 = no refinement)."""
+
+    refine_range_steps: float = 2.0
+    """Half-width of the refinement sweep in coarse inverse-depth steps."""
+
+    num_sources: int = 4
+    """Source views per reference view (chosen by co-visibility and baseline)."""
+
+    num_best_sources: int = 2
+    """Costs averaged per pixel over this many best source views (occlusion robustness)."""
+
+    ncc_window_px: int = 5
+    """Side of the NCC window (odd, pixels of the working resolution)."""
+
+    min_tri_angle_deg: float = 1.0
+    """Source views seeing the shared sparse points under a smaller angle are not chosen."""
+
+    depth_margin: float = 0.3
+    """Widen the sparse-point inverse-depth range of each view by this fraction on each side."""
+
+    min_ncc: float = 0.5
+    """Drop depths whose aggregated NCC is below this (0..1)."""
+
+    min_texture: float = 1.5
+    """Drop pixels whose grey standard deviation in the NCC window is below this (0..255)."""
+
+    min_consistent_views: int = 2
+    """Keep a depth only when at least this many neighbouring depth maps agree with it."""
+
+    max_reproj_error_px: float = 1.0
+    """Geometric consistency: largest forward-backward reprojection error (working pixels)."""
+
+    max_rel_depth_diff: float = 0.01
+    """Geometric consistency: largest relative depth difference."""
+
+    voxel_size: float = 0.0
+    """Voxel of the fused cloud in SfM units (0 = automatic: one working pixel at the median
+    depth)."""
+
+    outlier_neighbors: int = 20
+    """Statistical outlier removal: neighbours per point (0 = off)."""
+
+    outlier_std_ratio: float = 2.0
+    """Statistical outlier removal: distance threshold in standard deviations."""
+
+    poisson_depth: int = 8
+    """Octree depth of the screened Poisson surface (0 = no surface)."""
+
+    poisson_trim_quantile: float = 0.1
+    """Remove the Poisson vertices of lowest density, this fraction of them (0..1)."""
+
+    num_threads: int = 2
+    """torch / Open3D threads."""
+
+    device: str = "auto"
+    """torch device for the plane sweep: 'auto' (CUDA when available), 'cpu' or 'cuda'."""

@@ -306,7 +306,7 @@ def _make_bifurcation(cfg: AirwayConfig, rng: np.random.Generator) -> Airway:
     allp = np.concatenate(pts)
     lo, hi = allp.min(0) - r_max - 2, allp.max(0) + r_max + 2
     area = sum(2 * math.pi * r.mean() * len(b) * 0.25 for b, r in zip(branches, radii))
-    h = max(math.sqrt(area / max(cfg.target_triangles, 200) * 0.9), 0.15)
+    h = max(math.sqrt(2.8 * area / max(cfg.target_triangles, 200)), 0.15)
     axes = [np.arange(lo[k], hi[k] + h, h) for k in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     groups = [(pts[0], rad[0], pts[3], rad[3]), (pts[1], rad[1], pts[4], rad[4]), (pts[2], rad[2], pts[5], rad[5])]

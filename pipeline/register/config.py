@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 
 @dataclass
@@ -35,7 +35,7 @@ class RegisterConfig:
     so3_samples: int = 12
     """Extra rotations, spread uniformly over SO(3), tried at each placement."""
 
-    scale_factors: list[float] = None  # type: ignore[assignment]
+    scale_factors: list[float] = field(default_factory=lambda: [1.0])
     """Multipliers of the thickness-based scale estimate tried at each placement."""
 
     coarse_points: int = 600
@@ -100,7 +100,3 @@ class RegisterConfig:
     min_margin: float = 0.1
     """A result whose trimmed residual is not at least this fraction better than the best
     distinct alternative fails (ambiguous fit, e.g. a featureless tube)."""
-
-    def __post_init__(self) -> None:
-        if self.scale_factors is None:
-            self.scale_factors = [1.0]

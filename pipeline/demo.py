@@ -1,0 +1,61 @@
+"""``endorecon demo``: build a small built-in phantom (video + CT) and run the whole pipeline on it.
+
+The phantom is made into ``<out>/phantom/`` (skipped on rerun when its config is unchanged), then
+``run`` goes frames -> sfm -> dense -> ct (from the phantom's CT *volume*) -> register (from the
+automatic initialisation) -> evaluate (against the phantom's ground truth) -> report.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "make a small phantom (video + CT) and run the whole pipeline on it, with accuracy against ground truth"
+
+#: The demo's preset, layered under the user's --config and --set: a small phantom and a fast
+#: dense preset so that the whole run takes a few minutes on two cores.
+DEMO_PRESET: dict = {
+    "phantom": {},
+    "dense": {},
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, default=Path("runs/demo"), help="run folder (default runs/demo; a rerun resumes)")
+    p.add_argument("--force", action="append", default=[], metavar="STAGE", help="rerun STAGE and what follows")
+
+
+def run_demo(cfg, out: Path, force: list[str] | None = None):
+    """Make the phantom (if needed) and run the pipeline on it; returns the PipelineResult."""
+    from pipeline import phantom
+    from pipeline.config import to_dict
+    from pipeline.orchestrate import Inputs, run_pipeline
+    from pipeline.runfolder import RunFolder, fingerprint
+
+    rf = RunFolder(out)
+    fp = fingerprint(to_dict(cfg.phantom), {}, {})
+    required = ("video.mp4", "intrinsics.yaml", "ct.nii.gz", "ct_mesh.ply", "phantom.json")
+    if "phantom" in (force or []) or not rf.is_done("phantom", fp, required):
+        with rf.stage("phantom", fp) as ctx:
+            phantom.run(cfg.phantom, out_dir=ctx.tmp_dir)
+    pdir = rf.stage_dir("phantom")
+    inputs = Inputs(
+        source=pdir / "video.mp4",
+        intrinsics=pdir / "intrinsics.yaml",
+        mask=pdir / "mask.png" if (pdir / "mask.png").exists() else None,
+        ct=[pdir / "ct.nii.gz"],
+        ground_truth=pdir,
+    )
+    return run_pipeline(cfg, inputs, out, force=[f for f in (force or []) if f != "phantom"] or None)
+
+
+def main(args: argparse.Namespace, cfg) -> int:
+    from pipeline.config import load_config
+    from pipeline.log import get_logger
+    from pipeline.run_cli import summarise
+
+    cfg = load_config(args.config, args.overrides, base=DEMO_PRESET)
+    result = run_demo(cfg, args.out, args.force)
+    summarise(result, get_logger("pipeline.demo"))
+    rg = result.summaries.get("register") or {}
+    return 0 if rg.get("success", False) else 3

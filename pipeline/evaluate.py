@@ -1,0 +1,105 @@
+"""Accuracy against a phantom's ground truth (the ``evaluate`` stage of a run on phantom data).
+
+Measured, all in CT millimetres:
+- ``camera_centre_rms_mm``: SfM camera centres mapped by the estimated ``T_ct_from_cloud`` versus
+  the true centres (end to end: SfM + registration);
+- ``camera_centre_rms_best_similarity_mm``: the same after the best similarity fit of the SfM
+  centres to the true ones (SfM alone, independent of the registration);
+- ``median_abs_distance_to_truth_mm`` / ``p90_abs_distance_to_truth_mm``: aligned dense cloud to
+  the true surface ``ct_mesh.ply`` of the phantom;
+- ``registration_vs_best_similarity``: rotation (deg), scale ratio and centre offset between the
+  estimated ``T_ct_from_cloud`` and the similarity fitted from the camera centres.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import InputError
+from pipeline.geometry import apply, decompose_similarity, rotation_angle_deg, umeyama
+from pipeline.io_utils import read_json, write_json
+from pipeline.log import get_logger
+
+log = get_logger(__name__)
+
+
+def _gt_index(name: str, frames_info: dict) -> int | None:
+    """Index of the ground-truth frame a keyframe came from."""
+    for entry in frames_info.get("frames", frames_info.get("selected", [])):
+        if isinstance(entry, dict) and entry.get("name") in (name, Path(name).stem):
+            for key in ("source_index", "index", "frame_index"):
+                if key in entry:
+                    return int(entry[key])
+    stem = Path(name).stem
+    digits = "".join(ch for ch in stem if ch.isdigit())
+    return int(digits) if digits else None
+
+
+def camera_centres(run_dir: Path, gt) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """(SfM centres, true centres, names) of the registered keyframes that have ground truth."""
+    cams = read_json(run_dir / "sfm" / "cameras.json")
+    frames_info = read_json(run_dir / "frames" / "frames.json")
+    gt_names = [Path(n).stem for n in gt.names]
+    est, true, names = [], [], []
+    for im in cams["images"]:
+        idx = None
+        stem = Path(im["name"]).stem
+        if stem in gt_names:
+            idx = gt_names.index(stem)
+        else:
+            idx = _gt_index(im["name"], frames_info)
+        if idx is None or not 0 <= idx < len(gt.names):
+            continue
+        est.append(im["center"])
+        true.append(gt.T_ct_from_camera[idx][:3, 3])
+        names.append(im["name"])
+    if len(est) < 3:
+        raise InputError(f"fewer than 3 keyframes of {run_dir} could be matched to the ground truth frames")
+    return np.asarray(est, float), np.asarray(true, float), names
+
+
+def run(*, run_dir: Path, ground_truth: Path, out_dir: Path) -> dict:
+    """Measure the run in ``run_dir`` against the phantom in ``ground_truth``; writes ``evaluate.json``."""
+    from pipeline._o3d import o3d
+    from pipeline.phantom import load_ground_truth
+    from pipeline.spatial import CovarianceTree
+
+    run_dir, out_dir = Path(run_dir), Path(out_dir)
+    gt = load_ground_truth(ground_truth)
+    est, true, names = camera_centres(run_dir, gt)
+    T_best = umeyama(est, true)
+    rms_best = float(np.sqrt(np.mean(np.sum((apply(T_best, est) - true) ** 2, axis=1))))
+    out: dict = {
+        "frames_compared": len(names),
+        "frames_in_ground_truth": len(gt.names),
+        "camera_centre_rms_best_similarity_mm": rms_best,
+        "frame": "CT (phantom) millimetres",
+    }
+    reg_file = run_dir / "register" / "registration.json"
+    if reg_file.exists():
+        reg = read_json(reg_file)
+        T = np.asarray(reg["T_ct_from_cloud"], float).reshape(4, 4)
+        err = np.linalg.norm(apply(T, est) - true, axis=1)
+        out["camera_centre_rms_mm"] = float(np.sqrt(np.mean(err**2)))
+        out["camera_centre_max_mm"] = float(err.max())
+        s_e, R_e, _ = decompose_similarity(T)
+        s_b, R_b, _ = decompose_similarity(T_best)
+        out["registration_vs_best_similarity"] = {
+            "rotation_deg": rotation_angle_deg(R_e.T @ R_b),
+            "scale_ratio": s_e / s_b,
+            "centroid_offset_mm": float(np.linalg.norm(apply(T, est.mean(0)[None])[0] - apply(T_best, est.mean(0)[None])[0])),
+        }
+        cloud = o3d.io.read_point_cloud(str(run_dir / "dense" / "cloud.ply"))
+        pts = apply(T, np.asarray(cloud.points))
+        mesh = o3d.io.read_triangle_mesh(str(gt.ct_mesh_path))
+        tree = CovarianceTree(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
+        d = tree.closest_points(pts).distances
+        out["median_abs_distance_to_truth_mm"] = float(np.median(d))
+        out["p90_abs_distance_to_truth_mm"] = float(np.percentile(d, 90))
+        out["mean_abs_distance_to_truth_mm"] = float(np.mean(d))
+        out["cloud_points"] = int(len(pts))
+    log.info("ground truth: camera centres %.3f mm (SfM alone %.3f mm)", out.get("camera_centre_rms_mm", float("nan")), rms_best)
+    write_json(out_dir / "evaluate.json", out)
+    return out

@@ -1,0 +1,162 @@
+"""The ICP driver: owns the loop, the termination test and the per-iteration record.
+
+Correspondences and weights come from :mod:`pipeline.register.matching`, the transform update
+from :mod:`pipeline.register.solvers`, the closest points from the tree (``pipeline.spatial``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from pipeline.register import matching as mt
+from pipeline.register import solvers as sv
+
+
+@dataclass
+class IcpOptions:
+    """Options of one ICP run."""
+
+    iterations: int = 30
+    metric: str = "point_to_point"
+    """'point_to_point' (Umeyama) or 'point_to_plane' (linearised)."""
+    weighting: str = "trim"
+    """'trim' (keep ``trim_fraction``) or 'sigma' (``inlier_sigma`` robust sigmas)."""
+    trim_fraction: float = 0.7
+    inlier_sigma: float = 3.0
+    max_distance_mm: float = 0.0
+    with_scale: bool = True
+    scale_bounds: tuple[float, float] = (0.0, np.inf)
+    """Clamp of the scale (CT mm per cloud unit) after each step."""
+    rotation_tol_deg: float = 1e-3
+    translation_tol: float = 1e-5
+    """Convergence when the cloud's points move less than this fraction of its RMS radius."""
+    threads: int | None = None
+    stage: str = ""
+
+
+@dataclass
+class IcpOutcome:
+    """Result of one ICP run."""
+
+    T: np.ndarray
+    iterations: int
+    converged: bool
+    reason: str
+    matches: mt.Matches | None
+    rms_mm: float
+    inlier_fraction: float
+    trimmed_rms_mm: float
+    history: list[dict] = field(default_factory=list)
+
+
+def _step(x: np.ndarray, m: mt.Matches, opts: IcpOptions, scale: float) -> np.ndarray:
+    w = m.weights
+    keep = w > 0
+    if opts.metric == "point_to_plane":
+        return sv.point_to_plane_step(x[keep], m.closest[keep], m.normals[keep], w[keep], with_scale=opts.with_scale)
+    return sv.umeyama(x[keep], m.closest[keep], w[keep], with_scale=opts.with_scale)
+
+
+def run_icp(
+    points: np.ndarray,
+    target: mt.Target,
+    T0: np.ndarray,
+    opts: IcpOptions,
+    *,
+    hints: np.ndarray | None = None,
+    callback: Callable[[dict], None] | None = None,
+) -> IcpOutcome:
+    """Similarity ICP of ``points`` (cloud units) onto ``target`` starting from ``T0``.
+
+    Each iteration: transform, match (hinted by the previous iteration's faces), weight, solve
+    for an increment, compose, clamp the scale, test convergence on the change of the
+    transform (rotation angle and the RMS motion of the points relative to their RMS radius).
+
+    Returns:
+        :class:`IcpOutcome` with the final transform, the last matches (evaluated at the final
+        transform) and a history of dicts ``{iteration, stage, scale, rms_mm,
+        inlier_fraction, delta_rotation_deg, delta_translation_mm}``.
+    """
+    P = np.asarray(points, dtype=np.float64)
+    T = np.array(T0, dtype=np.float64)
+    centre = P.mean(axis=0)
+    radius = float(np.sqrt(np.mean(np.sum((P - centre) ** 2, axis=1)))) or 1.0
+    history: list[dict] = []
+    converged, reason = False, "max_iterations"
+    m = None
+    it = 0
+    for it in range(1, opts.iterations + 1):
+        x = sv.apply(T, P)
+        m = mt.compute_matches(target, x, hints, opts.threads)
+        hints = m.faces
+        if opts.weighting == "sigma":
+            mt.filter_sigma(m, opts.inlier_sigma, opts.max_distance_mm)
+        else:
+            mt.filter_trimmed(m, opts.trim_fraction)
+        keep = m.weights > 0
+        rms = float(np.sqrt(np.mean(m.distances[keep] ** 2))) if keep.any() else np.inf
+        scale_now = float(np.cbrt(np.linalg.det(T[:3, :3])))
+        if keep.sum() < 6:
+            reason = "too_few_matches"
+            break
+        try:
+            dT = _step(x, m, opts, scale_now)
+        except (ValueError, np.linalg.LinAlgError):
+            reason = "degenerate"
+            break
+        T_new = dT @ T
+        s_new, R_new, t_new = sv.decompose_similarity(T_new)
+        lo, hi = opts.scale_bounds
+        if not (lo <= s_new <= hi):
+            s_clamped = float(np.clip(s_new, lo, hi))
+            # keep the centroid of the matched points where the step put it
+            c = centre
+            moved = s_new * R_new @ c + t_new
+            T_new = sv.make_similarity(s_clamped, R_new, moved - s_clamped * R_new @ c)
+        # change of the transform: rotation angle, RMS motion of the points
+        dR = T_new[:3, :3] @ np.linalg.inv(T[:3, :3])
+        s_d = np.cbrt(np.linalg.det(dR))
+        d_rot = sv.rotation_angle_deg(dR / s_d)
+        d_move = float(np.linalg.norm(sv.apply(T_new, centre[None])[0] - sv.apply(T, centre[None])[0]))
+        d_scale = abs(s_d - 1.0) * radius * scale_now
+        d_trans = float(np.hypot(d_move, d_scale))
+        T = T_new
+        rec = {
+            "iteration": it,
+            "stage": opts.stage,
+            "scale": float(np.cbrt(np.linalg.det(T[:3, :3]))),
+            "rms_mm": rms,
+            "inlier_fraction": float(keep.mean()),
+            "delta_rotation_deg": float(d_rot),
+            "delta_translation_mm": d_trans,
+        }
+        history.append(rec)
+        if callback is not None:
+            callback(rec)
+        size_mm = radius * scale_now
+        if d_rot < opts.rotation_tol_deg and d_trans < opts.translation_tol * size_mm:
+            converged, reason = True, "converged"
+            break
+    # evaluate at the final transform
+    x = sv.apply(T, P)
+    m = mt.compute_matches(target, x, hints, opts.threads)
+    if opts.weighting == "sigma":
+        mt.filter_sigma(m, opts.inlier_sigma, opts.max_distance_mm)
+    else:
+        mt.filter_trimmed(m, opts.trim_fraction)
+    keep = m.weights > 0
+    rms = float(np.sqrt(np.mean(m.distances[keep] ** 2))) if keep.any() else np.inf
+    return IcpOutcome(
+        T=T,
+        iterations=it,
+        converged=converged,
+        reason=reason,
+        matches=m,
+        rms_mm=rms,
+        inlier_fraction=float(keep.mean()),
+        trimmed_rms_mm=mt.trimmed_rms(m.distances, opts.trim_fraction),
+        history=history,
+    )

@@ -1,0 +1,188 @@
+"""Off-screen PNG renderings with matplotlib (Agg): no display, no OpenGL.
+
+Meshes and clouds are drawn with an orthographic camera and the painter's algorithm: every
+triangle and every point (a small screen-space square) becomes one polygon of a single
+``PolyCollection``, sorted far to near, shaded by ``|n . view|`` (two-sided Lambert).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.io_utils import atomic_path
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def view_directions(points: np.ndarray, k: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``k`` (view direction, screen-right) pairs from the principal axes of ``points``.
+
+    The long axis runs across the screen; views look along the thinner axes, then obliquely.
+    """
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(p) >= 3:
+        c = p - p.mean(axis=0)
+        _, _, vt = np.linalg.svd(c[:: max(1, len(c) // 20000)], full_matrices=False)
+        e1, e2, e3 = vt[0], vt[1], vt[2] if len(vt) > 2 else np.cross(vt[0], vt[1])
+    else:
+        e1, e2, e3 = np.eye(3)
+    cands = [-e3, -e2, e3, e2, -e3 - e2 + 0.7 * e1, -e3 + e2 - 0.7 * e1, -e1, e1]
+    out = []
+    for d in cands[: max(1, k)]:
+        d = d / np.linalg.norm(d)
+        r = e1 - np.dot(e1, d) * d
+        if np.linalg.norm(r) < 1e-6:
+            r = e2 - np.dot(e2, d) * d
+        out.append((d, r / np.linalg.norm(r)))
+    return out
+
+
+def _project(x: np.ndarray, d: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    u = np.cross(r, d)
+    return np.stack([x @ r, x @ u], axis=1), x @ d
+
+
+def render_scene(
+    path: str | os.PathLike,
+    *,
+    view: tuple[np.ndarray, np.ndarray],
+    mesh: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    points: tuple[np.ndarray, np.ndarray] | None = None,
+    path_points: np.ndarray | None = None,
+    colorbar: tuple[str, float, float, str] | None = None,
+    title: str = "",
+    size_px: int = 900,
+) -> Path:
+    """Render one view to a PNG, atomically.
+
+    Args:
+        view: (view direction, screen-right direction) from :func:`view_directions`.
+        mesh: (vertices (N,3), faces (F,3), vertex RGB (N,3) in [0, 1]).
+        points: (points (P,3), RGB (P,3) in [0, 1]).
+        path_points: camera centres (K,3) drawn as a line on top.
+        colorbar: (matplotlib colormap name, vmin, vmax, label).
+    """
+    plt = _plt()
+    from matplotlib.collections import PolyCollection
+
+    d, r = view
+    polys, depths, colours = [], [], []
+    all_xy = []
+    if mesh is not None:
+        v, f, rgb = mesh
+        xy, z = _project(v, d, r)
+        tri = v[f]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        nn = np.linalg.norm(n, axis=1)
+        shade = 0.35 + 0.65 * np.abs(n @ d) / np.where(nn > 0, nn, 1.0)
+        polys.append(xy[f])
+        depths.append(z[f].mean(axis=1))
+        colours.append(np.clip(rgb[f].mean(axis=1) * shade[:, None], 0, 1))
+        all_xy.append(xy)
+    if points is not None and len(points[0]):
+        pts, prgb = points
+        xy, z = _project(pts, d, r)
+        all_xy.append(xy)
+    if not all_xy:
+        raise ValueError("nothing to render")
+    xy_all = np.concatenate(all_xy)
+    lo, hi = xy_all.min(axis=0), xy_all.max(axis=0)
+    span = float(max(hi[0] - lo[0], hi[1] - lo[1], 1e-9))
+    if points is not None and len(points[0]):
+        h = span / size_px * 1.6  # half-size of a point square: ~3 px
+        sq = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
+        polys.append(xy[:, None, :] + sq[None])
+        depths.append(z)
+        colours.append(np.clip(prgb, 0, 1))
+    # pad triangles to 4 corners (repeat the last) so that all polygons share one array
+    polys = [p if p.shape[1] == 4 else np.concatenate([p, p[:, -1:]], axis=1) for p in polys]
+    P = np.concatenate(polys)
+    Z = np.concatenate(depths)
+    C = np.concatenate(colours)
+    order = np.argsort(-Z, kind="stable")  # far first
+    fig = plt.figure(figsize=(size_px / 100, size_px / 100), dpi=100)
+    ax = fig.add_axes([0.02, 0.02, 0.8 if colorbar else 0.96, 0.9])
+    ax.add_collection(PolyCollection(P[order], facecolors=C[order], edgecolors="none", antialiaseds=False))
+    if path_points is not None and len(path_points) > 1:
+        cxy, _ = _project(np.asarray(path_points, np.float64), d, r)
+        ax.plot(cxy[:, 0], cxy[:, 1], "-", color="black", lw=1.5)
+        ax.plot(cxy[:1, 0], cxy[:1, 1], "o", color="black", ms=5)
+        lo = np.minimum(lo, cxy.min(axis=0))
+        hi = np.maximum(hi, cxy.max(axis=0))
+    pad = 0.03 * span
+    ax.set_xlim(lo[0] - pad, hi[0] + pad)
+    ax.set_ylim(lo[1] - pad, hi[1] + pad)
+    ax.set_aspect("equal")
+    ax.set_axis_off()
+    ax.set_title(title, fontsize=10)
+    if colorbar:
+        import matplotlib.cm as cm
+        from matplotlib.colors import Normalize
+
+        cmap, vmin, vmax, label = colorbar
+        cax = fig.add_axes([0.86, 0.15, 0.03, 0.7])
+        fig.colorbar(cm.ScalarMappable(norm=Normalize(vmin, vmax), cmap=cmap), cax=cax, label=label)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return Path(path)
+
+
+def colormap_rgb(values: np.ndarray, cmap: str, vmin: float, vmax: float) -> np.ndarray:
+    """(N, 3) RGB in [0, 1] of ``values`` through a matplotlib colormap clipped to [vmin, vmax]."""
+    import matplotlib
+
+    t = (np.asarray(values, np.float64) - vmin) / max(vmax - vmin, 1e-12)
+    return matplotlib.colormaps[cmap](np.clip(t, 0, 1))[:, :3]
+
+
+def plot_histogram(path: str | os.PathLike, hist, *, xlabel: str, threshold: float | None = None,
+                   title: str = "") -> Path:
+    """Bar chart of a :class:`pipeline.report.stats.Histogram` (finite bins; open bins in the legend)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 3.6), dpi=100)
+    lo, hi, c = hist.lo[1:-1], hist.hi[1:-1], hist.counts[1:-1]
+    ax.bar(lo, c, width=hi - lo, align="edge", color="#3b75af", edgecolor="none")
+    if threshold is not None:
+        for t in (-threshold, threshold):
+            ax.axvline(t, color="#d62728", ls="--", lw=1)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("points")
+    ax.set_title(f"{title}  (below range: {hist.counts[0]}, above range: {hist.counts[-1]})", fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_history(path: str | os.PathLike, history: list[dict]) -> Path | None:
+    """One panel per numeric key of the registration history against the iteration; None if none."""
+    keys = [k for k in (history[0] if history else {}) if k not in ("iteration", "T", "transform")
+            and all(isinstance(h.get(k), (int, float)) and not isinstance(h.get(k), bool) for h in history)]
+    if not keys:
+        return None
+    keys = keys[:6]
+    plt = _plt()
+    fig, axes = plt.subplots(len(keys), 1, figsize=(7, 1.6 * len(keys) + 0.6), dpi=100, sharex=True, squeeze=False)
+    it = [h.get("iteration", i) for i, h in enumerate(history)]
+    for ax, k in zip(axes[:, 0], keys):
+        ax.plot(it, [h[k] for h in history], "-o", ms=2, color="#3b75af")
+        ax.set_ylabel(k, fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("iteration")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return Path(path)
