@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 
 @dataclass
@@ -11,3 +12,29 @@ class CtConfig:
 
     units: str = "mm"
     """Units of a mesh input: 'mm', 'cm' or 'm' (volumes carry their own spacing in mm)."""
+
+    threshold_hu: float = -400.0
+    """Iso-value (Hounsfield units) of the airway wall in a CT volume: air is below it."""
+
+    hu_offset: str = "auto"
+    """'auto': a volume whose values are all >= 0 is taken as stored HU + 1024 (common for
+    unsigned scanners) and the threshold is shifted, with a warning; 'none': use values as HU."""
+
+    seed_point_mm: Optional[list[float]] = None
+    """Physical point (x, y, z in mm, the image's frame) inside the airway; None = choose the
+    largest air region that is not the outside of the body."""
+
+    min_air_voxels: int = 50
+    """Smallest air component (voxels) accepted as the airway."""
+
+    smoothing_iterations: int = 10
+    """Taubin smoothing iterations of the extracted surface (0 = none; volume input only)."""
+
+    target_triangles: int = 0
+    """Decimate the extracted or loaded surface to about this many triangles (0 = keep)."""
+
+    max_nonmanifold_fraction: float = 0.05
+    """Refuse a mesh whose fraction of non-manifold edges (shared by > 2 faces) exceeds this."""
+
+    orient_rays: int = 400
+    """Rays cast per connected component to decide which side is the lumen."""

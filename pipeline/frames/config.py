@@ -29,8 +29,9 @@ class FramesConfig:
     """Drop frames that moved less than this mean absolute difference (grey levels of a 64 px
     thumbnail) since the previous kept frame: a stationary scope adds nothing."""
 
-    name_format: str = "frame_{index:06d}"
-    """Names of frames read from a video (``index`` = 0-based frame number in the file);
+    name_format: str = "{index:05d}"
+    """Names of frames read from a video (``index`` = 0-based frame number in the file; the
+    phantom names its frames the same way);
     frames read from a folder keep their file stem."""
 
     detect_fov: bool = True

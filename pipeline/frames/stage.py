@@ -57,7 +57,7 @@ class FramesResult:
 class FrameSource:
     """Random-ish access to the frames of a video file or an image folder (BGR uint8)."""
 
-    def __init__(self, source: Path, name_format: str = "frame_{index:06d}"):
+    def __init__(self, source: Path, name_format: str = "{index:05d}"):
         source = Path(source)
         if not source.exists():
             raise InputError(f"source {source} not found; pass a video file or a folder of images")

@@ -244,7 +244,7 @@ def make_airway(cfg: AirwayConfig, seed: int) -> Airway:
             shape += amp * np.cos(k * theta[None, :] + ph + 2 * np.pi * fr * u[:, None])
         rr = r[:, None] * shape
         if cfg.ring_amplitude_mm > 0:
-            rr += cfg.ring_amplitude_mm * np.cos(2 * np.pi * s / cfg.ring_spacing_mm)[:, None] ** 8
+            rr += cfg.ring_amplitude_mm * np.cos(np.pi * s / cfg.ring_spacing_mm)[:, None] ** 4
         return rr
 
     r_mean = 0.5 * (cfg.entry_radius_mm + cfg.deep_radius_mm)
@@ -436,29 +436,55 @@ def load_airway_mesh(paths: list[str | Path] | str | Path, units: str = "mm", *,
         fs.append(f + off)
         off += len(v)
     verts, faces = np.concatenate(vs), np.concatenate(fs)
-    verts, faces = _merge_vertices(verts, faces, tol=1e-4 * scale)
+    verts, faces = _merge_vertices(verts, faces)
     centerline = compute_centerline(verts, faces, step_mm=cfg.centerline_step_mm, start_near=first_centroid)
     faces = _orient_into_lumen(verts, faces, centerline)
     centerline = _push_inside(verts, faces, centerline)
     centerline = _resample_polyline(centerline, cfg.centerline_step_mm)
     radius = _inscribed_radius(verts, faces, centerline)
+    # the section centroids near the open ends drift onto the rim: trim where the lumen collapses
+    ok = np.nonzero(radius >= 0.35 * np.median(radius))[0]
+    if len(ok) >= 2:
+        centerline, radius = centerline[ok[0]:ok[-1] + 1], radius[ok[0]:ok[-1] + 1]
     log.info("loaded airway mesh %s: %d vertices, %d faces, centreline %.0f mm",
              ", ".join(p.name for p in paths), len(verts), len(faces),
              np.linalg.norm(np.diff(centerline, axis=0), axis=1).sum())
     return Airway(verts, faces, centerline, radius, [str(p) for p in paths])
 
 
-def _merge_vertices(verts: np.ndarray, faces: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
-    key = np.round(verts / tol).astype(np.int64)
-    _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    inv = inv.reshape(-1)
+def _merge_vertices(verts: np.ndarray, faces: np.ndarray, tol: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Merge vertices closer than ``tol`` (default 2 % of the median edge), drop degenerate and
+    duplicated faces and components of fewer than 10 faces (stray triangles)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    if tol is None:
+        e = np.linalg.norm(verts[faces[:, 1]] - verts[faces[:, 0]], axis=1)
+        tol = 0.02 * float(np.median(e))
+    pairs = cKDTree(verts).query_pairs(tol, output_type="ndarray")
+    n = len(verts)
+    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else coo_matrix((n, n))
+    _, inv = connected_components(g, directed=False)
+    _, first = np.unique(inv, return_index=True)
     nv = verts[first]
     nf = inv[faces]
     ok = (nf[:, 0] != nf[:, 1]) & (nf[:, 1] != nf[:, 2]) & (nf[:, 0] != nf[:, 2])
     nf = nf[ok]
-    # drop duplicated faces (same vertex set)
     _, uf = np.unique(np.sort(nf, axis=1), axis=0, return_index=True)
-    return nv, nf[np.sort(uf)]
+    nf = nf[np.sort(uf)]
+    # drop tiny edge-connected components (stray triangles) and unused vertices
+    import trimesh
+
+    m = len(nv)
+    tm = trimesh.Trimesh(nv, nf, process=False)
+    lab = trimesh.graph.connected_component_labels(tm.face_adjacency, node_count=len(nf))
+    size = np.bincount(lab)
+    nf = nf[size[lab] >= 10]
+    used = np.unique(nf)
+    remap = -np.ones(m, np.int64)
+    remap[used] = np.arange(len(used))
+    return nv[used], remap[nf]
 
 
 def compute_centerline(verts: np.ndarray, faces: np.ndarray, *, step_mm: float = 1.0,
@@ -537,3 +563,55 @@ def _push_inside(verts: np.ndarray, faces: np.ndarray, curve: np.ndarray, min_fr
         curve[bad] = cp[bad] + n * target[bad][:, None]
         curve = _smooth_path(curve, 1.0)
     return curve
+
+
+# ----------------------------------------------------------------------------- open ends
+
+
+def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """Closed boundary loops (vertex index arrays) of a mesh, each in the faces' half-edge order."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    key = e[:, 0] * (int(faces.max()) + 1) + e[:, 1]
+    rkey = e[:, 1] * (int(faces.max()) + 1) + e[:, 0]
+    border = e[~np.isin(key, rkey)]
+    nxt: dict[int, list[int]] = {}
+    for a, b in border:
+        nxt.setdefault(int(a), []).append(int(b))
+    loops = []
+    while nxt:
+        start = next(iter(nxt))
+        loop = [start]
+        cur = start
+        while True:
+            outs = nxt.get(cur)
+            if not outs:
+                break
+            n = outs.pop()
+            if not outs:
+                del nxt[cur]
+            if n == start:
+                break
+            loop.append(n)
+            cur = n
+        if len(loop) >= 3:
+            loops.append(np.asarray(loop, np.int64))
+    return loops
+
+
+def cap_open_ends(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Close every boundary loop with a fan around its centroid, orientation consistent with the mesh.
+
+    Returns (vertices, faces, number of caps). Cap faces keep the normals into the lumen, so the
+    capped mesh encloses the lumen (used to make the CT lumen a closed air region).
+    """
+    loops = boundary_loops(faces)
+    vs, fs = [vertices], [faces]
+    n = len(vertices)
+    for loop in loops:
+        c = n
+        vs.append(vertices[loop].mean(0, keepdims=True))
+        n += 1
+        a, b = loop, np.roll(loop, -1)
+        # the mesh walks the boundary a -> b; the cap must walk b -> a
+        fs.append(np.stack([b, a, np.full(len(a), c)], 1))
+    return np.concatenate(vs), np.concatenate(fs).astype(np.int64), len(loops)

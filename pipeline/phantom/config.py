@@ -21,7 +21,7 @@ class AirwayConfig:
     """Relative amplitude of the elliptic cross-section (0 = circular)."""
     bump_amplitude: float = 0.04
     """Relative amplitude of the low-order angular bumps of the cross-section."""
-    ring_amplitude_mm: float = 0.25
+    ring_amplitude_mm: float = 0.15
     """Height of the cartilage-like ridges (0 = none), mm."""
     ring_spacing_mm: float = 4.0
     """Spacing of the cartilage-like ridges, mm."""
@@ -82,11 +82,11 @@ class EndoscopeConfig:
     model: str = "PINHOLE"
     """Camera model: 'PINHOLE' or 'OPENCV_FISHEYE' (equidistant with k1..k4)."""
     fov_deg: float = 100.0
-    """Field of view across the image diagonal circle (the circular field-of-view edge), degrees."""
+    """Field of view across the circular field of view (edge to edge through the centre), degrees."""
     fisheye_k: list[float] = field(default_factory=lambda: [-0.02, 0.004, -0.001, 0.0])
     """OpenCV fisheye distortion k1..k4 (used when ``model`` is OPENCV_FISHEYE)."""
     fov_circle_fraction: float = 0.98
-    """Radius of the circular field of view as a fraction of the half image diagonal... capped so the circle touches the long edges ((0, 1])."""
+    """Radius of the circular field of view as a fraction of half the shorter image side (> 1 clips the circle)."""
     fps: float = 25.0
     """Frame rate of ``video.mp4``, frames/s."""
     light_power: float = 1.0
@@ -115,7 +115,7 @@ class EndoscopeConfig:
 class TextureConfig:
     """Procedural 3-D mucosa texture (a function of the surface point, consistent across frames)."""
 
-    base_rgb: list[float] = field(default_factory=lambda: [0.80, 0.42, 0.36])
+    base_rgb: list[float] = field(default_factory=lambda: [0.75, 0.24, 0.17])
     """Mean albedo of the mucosa (linear RGB, 0..1)."""
     blotch_scale_mm: float = 6.0
     """Size of the large blotches, mm."""

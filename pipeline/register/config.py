@@ -38,28 +38,28 @@ class RegisterConfig:
     scale_factors: list[float] = field(default_factory=lambda: [1.0])
     """Multipliers of the thickness-based scale estimate tried at each placement."""
 
-    coarse_points: int = 600
+    coarse_points: int = 400
     """Cloud points used by the first coarse round (random subsample)."""
 
     coarse_iterations: int = 6
     """Point-to-point ICP iterations of the first coarse round (every candidate)."""
 
-    coarse_keep: int = 24
+    coarse_keep: int = 12
     """Candidates kept after the first coarse round for the second."""
 
-    coarse2_points: int = 2000
+    coarse2_points: int = 1000
     """Cloud points of the second coarse round."""
 
     coarse2_iterations: int = 12
     """ICP iterations of the second coarse round."""
 
-    refine_candidates: int = 4
+    refine_candidates: int = 3
     """Distinct candidates refined before the fine stage (the runner-up gives the margin)."""
 
-    refine_points: int = 5000
+    refine_points: int = 3000
     """Cloud points of the refine stage."""
 
-    refine_iterations: int = 30
+    refine_iterations: int = 25
     """ICP iterations of the refine stage."""
 
     trim_fraction: float = 0.7

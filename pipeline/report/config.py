@@ -18,6 +18,9 @@ class ReportConfig:
     coverage_threshold_mm: float = 2.0
     """A CT vertex with a reconstruction point within this distance (mm) counts as covered."""
 
+    signed_color_range_mm: float = 0.0
+    """Signed distances are coloured over [-r, r] (mm); 0 = auto: p95 of |d| rounded up to 0.5 mm, <= max_distance_mm."""
+
     histogram_bin_mm: float = 0.1
     """Width (mm) of the signed-distance histogram bins over [-max_distance_mm, max_distance_mm]."""
 
@@ -25,7 +28,7 @@ class ReportConfig:
     """The CT mesh and the surface are decimated to at most this many triangles in report.html."""
 
     html_max_points: int = 50_000
-    """The cloud is subsampled (uniformly at random, fixed seed) to at most this many points in report.html."""
+    """The cloud is subsampled (uniformly at random, seed 0) to at most this many points in report.html."""
 
     png_views: int = 3
     """Number of viewpoints rendered off-screen for the PNG distance colour maps."""
@@ -38,6 +41,3 @@ class ReportConfig:
 
     png_max_points: int = 30_000
     """The cloud is subsampled to at most this many points for the PNG renderings."""
-
-    seed: int = 0
-    """Seed of the subsampling, so reports of the same inputs are identical."""

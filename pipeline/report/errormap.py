@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.errors import InputError
-from pipeline.report._spatial import tree_class
+from pipeline.spatial import CovarianceTree
 
 SIGN_CONVENTION = (
     "signed_distance_mm > 0: the point lies on the lumen (air) side of the CT wall; < 0: behind the wall, "
@@ -91,7 +91,7 @@ def signed_distances(
     if len(points_mm) == 0:
         return np.zeros(0), np.zeros((0, 3)), np.zeros(0, np.int64)
     if tree is None:
-        tree = tree_class()(ct_vertices_mm, ct_faces)
+        tree = CovarianceTree(ct_vertices_mm, ct_faces)
     res = tree.closest_points(points_mm)
     faces_idx = np.asarray(res.faces, np.int64)
     closest = np.asarray(res.points, np.float64).reshape(-1, 3)
@@ -112,7 +112,7 @@ def coverage_distances(points_mm: np.ndarray, ct_vertices_mm: np.ndarray, max_di
     """(M,) distance of each CT vertex to the nearest point, capped at ``max_distance_mm``."""
     if len(points_mm) == 0:
         return np.full(len(ct_vertices_mm), float(max_distance_mm))
-    tree = tree_class().from_points(points_mm)
+    tree = CovarianceTree.from_points(points_mm)
     res = tree.closest_points(ct_vertices_mm, max_distance=max_distance_mm)
     d = np.asarray(res.distances, np.float64)
     d = np.where(np.asarray(res.faces) < 0, max_distance_mm, d)
@@ -145,7 +145,7 @@ def errormap(
     """
     if not max_distance_mm > 0:
         raise InputError(f"max_distance_mm must be > 0, got {max_distance_mm}")
-    points = _check("points_ct_mm", np.asarray(points_ct_mm).reshape(-1, 3))
+    points = _check("points_ct_mm", points_ct_mm)
     verts = _check("ct_vertices_mm", ct_vertices_mm)
     faces = _check("ct_faces", ct_faces, dtype=np.int64)
     if len(verts) == 0 or len(faces) == 0:

@@ -167,20 +167,24 @@ def plot_histogram(path: str | os.PathLike, hist, *, xlabel: str, threshold: flo
 
 
 def plot_history(path: str | os.PathLike, history: list[dict]) -> Path | None:
-    """One panel per numeric key of the registration history against the iteration; None if none."""
-    keys = [k for k in (history[0] if history else {}) if k not in ("iteration", "T", "transform")
-            and all(isinstance(h.get(k), (int, float)) and not isinstance(h.get(k), bool) for h in history)]
-    if not keys:
+    """One panel per numeric key of the registration history against the step; None if none."""
+    from pipeline.report.stats import history_series
+
+    step, series, stages = history_series(history)
+    if not series:
         return None
-    keys = keys[:6]
     plt = _plt()
-    fig, axes = plt.subplots(len(keys), 1, figsize=(7, 1.6 * len(keys) + 0.6), dpi=100, sharex=True, squeeze=False)
-    it = [h.get("iteration", i) for i, h in enumerate(history)]
-    for ax, k in zip(axes[:, 0], keys):
-        ax.plot(it, [h[k] for h in history], "-o", ms=2, color="#3b75af")
-        ax.set_ylabel(k, fontsize=8)
+    fig, axes = plt.subplots(len(series), 1, figsize=(7, 1.5 * len(series) + 0.6), dpi=100, sharex=True,
+                             squeeze=False)
+    for ax, (k, y) in zip(axes[:, 0], series.items()):
+        ax.plot(step, y, "-o", ms=2, color="#3b75af")
+        ax.set_ylabel(k, fontsize=7)
         ax.grid(alpha=0.3)
-    axes[-1, 0].set_xlabel("iteration")
+        for i, name in stages:
+            ax.axvline(i - 0.5, color="#888", lw=0.8, ls=":")
+    for i, name in stages:
+        axes[0, 0].annotate(name, (i, 1.0), xycoords=("data", "axes fraction"), fontsize=7, va="bottom")
+    axes[-1, 0].set_xlabel("ICP step (all stages)")
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")

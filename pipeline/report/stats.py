@@ -110,3 +110,27 @@ def cloud_statistics(points: np.ndarray, units: str) -> dict:
         d, _ = cKDTree(p).query(sample, k=2)
         out[f"median_spacing_{units}"] = float(np.median(d[:, 1]))
     return out
+
+
+def history_series(history: list[dict], max_keys: int = 6) -> tuple[np.ndarray, dict[str, np.ndarray], list[tuple[int, str]]]:
+    """Registration history as plottable series.
+
+    Returns ``(step, series, stages)``: the running step index (histories of successive ICP
+    stages restart their ``iteration``), every numeric key (NaN where an entry lacks it; at most
+    ``max_keys``, in first-seen order, ``iteration`` excluded) and ``(step, name)`` where the
+    ``stage`` field changes.
+    """
+    keys: list[str] = []
+    for h in history:
+        for k, v in h.items():
+            if k != "iteration" and k not in keys and isinstance(v, (int, float)) and not isinstance(v, bool):
+                keys.append(k)
+    keys = keys[:max_keys]
+    series = {k: np.array([float(h[k]) if isinstance(h.get(k), (int, float)) else np.nan for h in history])
+              for k in keys}
+    stages: list[tuple[int, str]] = []
+    for i, h in enumerate(history):
+        name = h.get("stage")
+        if name is not None and (not stages or stages[-1][1] != str(name)):
+            stages.append((i, str(name)))
+    return np.arange(len(history)), series, stages

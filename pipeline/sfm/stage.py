@@ -141,7 +141,9 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
 
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "PINHOLE"
-    reader.camera_params = ",".join(repr(float(v)) for v in (intr.fx, intr.fy, intr.cx, intr.cy))
+    # camera.yaml uses the OpenCV convention (pixel centres at integers); COLMAP puts them at
+    # i + 0.5, so its principal point is half a pixel larger
+    reader.camera_params = ",".join(repr(float(v)) for v in (intr.fx, intr.fy, intr.cx + 0.5, intr.cy + 0.5))
     if mask_dir is not None:
         reader.mask_path = str(mask_dir)
     ext = pycolmap.FeatureExtractionOptions()

@@ -1,9 +1,161 @@
-// Placeholder core proving the nanobind build; replaced by the closest-point engine.
+// nanobind bindings of the closest-point engine (module pipeline.spatial._core).
+// Inputs cross as C-contiguous float64 (N,3) / int64 views (the Python layer converts dtype and
+// layout); the build copies what it keeps; queries read the views with the GIL released and
+// return numpy arrays that own their memory.
 #include <nanobind/nanobind.h>
+#include <nanobind/ndarray.h>
+#include <nanobind/stl/optional.h>
 #include <nanobind/stl/string.h>
+#include <nanobind/stl/unique_ptr.h>
+
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <optional>
+#include <stdexcept>
 #include <string>
+
+#include "index.hpp"
+
 namespace nb = nanobind;
+using namespace nb::literals;
+
+namespace {
+
+using Points = nb::ndarray<const double, nb::shape<-1, 3>, nb::c_contig, nb::device::cpu>;
+using Faces = nb::ndarray<const int64_t, nb::shape<-1, 3>, nb::c_contig, nb::device::cpu>;
+using Ids = nb::ndarray<const int64_t, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
+
+template <class T>
+T* alloc(size_t n) {
+  return new T[n == 0 ? 1 : n];
+}
+
+template <class T>
+nb::ndarray<nb::numpy, T> owned(T* data, std::initializer_list<size_t> shape) {
+  nb::capsule owner(data, [](void* p) noexcept { delete[] static_cast<T*>(p); });
+  return nb::ndarray<nb::numpy, T>(data, shape, owner);
+}
+
+void check_finite(const double* x, size_t n, const char* what) {
+  for (size_t i = 0; i < n; ++i)
+    if (!std::isfinite(x[i]))
+      throw std::invalid_argument(std::string(what) + " contain non-finite values");
+}
+
+spatial::BuildOptions options(int leaf_size, double min_diag, int threads) {
+  if (leaf_size < 1) throw std::invalid_argument("leaf_size must be >= 1");
+  if (!(min_diag >= 0.0)) throw std::invalid_argument("min_diag must be >= 0");
+  spatial::BuildOptions opt;
+  opt.leaf_size = leaf_size;
+  opt.min_diag = min_diag;
+  opt.threads = threads;
+  return opt;
+}
+
+constexpr int64_t MAX_THINGS = std::numeric_limits<int32_t>::max() / 2;
+
+std::unique_ptr<spatial::Index> build_mesh(const std::string& kind, Points vertices, Faces faces,
+                                           int leaf_size, double min_diag, int threads) {
+  const int64_t nv = static_cast<int64_t>(vertices.shape(0));
+  const int64_t nf = static_cast<int64_t>(faces.shape(0));
+  if (nv == 0 || nf == 0) throw std::invalid_argument("the mesh is empty (no vertices or faces)");
+  if (nf > MAX_THINGS) throw std::invalid_argument("too many faces");
+  const spatial::BuildOptions opt = options(leaf_size, min_diag, threads);
+  const double* V = vertices.data();
+  const int64_t* F = faces.data();
+  check_finite(V, static_cast<size_t>(nv) * 3, "vertices");
+  for (int64_t i = 0; i < nf * 3; ++i)
+    if (F[i] < 0 || F[i] >= nv)
+      throw std::invalid_argument("faces index vertices out of range [0, " +
+                                  std::to_string(nv) + ")");
+  nb::gil_scoped_release release;
+  spatial::BuildInput in;
+  in.n = nf;
+  in.K = 3;
+  in.verts.resize(static_cast<size_t>(nf) * 9);
+  in.sort.resize(static_cast<size_t>(nf) * 3);
+  for (int64_t t = 0; t < nf; ++t)
+    for (int k = 0; k < 3; ++k)
+      for (int i = 0; i < 3; ++i) in.verts[9 * t + 3 * k + i] = V[3 * F[3 * t + k] + i];
+  for (int64_t t = 0; t < nf; ++t)
+    for (int i = 0; i < 3; ++i)
+      in.sort[3 * t + i] =
+          (in.verts[9 * t + i] + in.verts[9 * t + 3 + i] + in.verts[9 * t + 6 + i]) / 3.0;
+  return spatial::make_index<spatial::TriangleThings>(kind, in, opt);
+}
+
+std::unique_ptr<spatial::Index> build_points(const std::string& kind, Points points,
+                                             int leaf_size, double min_diag, int threads) {
+  const int64_t n = static_cast<int64_t>(points.shape(0));
+  if (n == 0) throw std::invalid_argument("the point cloud is empty");
+  if (n > MAX_THINGS) throw std::invalid_argument("too many points");
+  const spatial::BuildOptions opt = options(leaf_size, min_diag, threads);
+  check_finite(points.data(), static_cast<size_t>(n) * 3, "points");
+  nb::gil_scoped_release release;
+  spatial::BuildInput in;
+  in.n = n;
+  in.K = 1;
+  in.verts.assign(points.data(), points.data() + 3 * n);
+  in.sort = in.verts;
+  return spatial::make_index<spatial::PointThings>(kind, in, opt);
+}
+
+nb::tuple query(const spatial::Index& index, Points points, std::optional<Ids> hints,
+                double max_distance, int threads) {
+  const size_t n = points.shape(0);
+  if (!(max_distance >= 0.0)) throw std::invalid_argument("max_distance must be >= 0");
+  check_finite(points.data(), n * 3, "query points");
+  const int64_t* h = nullptr;
+  if (hints.has_value()) {
+    if (hints->shape(0) != n)
+      throw std::invalid_argument("hint_faces must have one entry per query point");
+    h = hints->data();
+    const int64_t m = index.size();
+    for (size_t i = 0; i < n; ++i)
+      if (h[i] < -1 || h[i] >= m)
+        throw std::invalid_argument("hint_faces out of range [-1, " + std::to_string(m) + ")");
+  }
+  double* pts = alloc<double>(3 * n);
+  double* dist = alloc<double>(n);
+  int64_t* ids = alloc<int64_t>(n);
+  double* bary = alloc<double>(3 * n);
+  auto a_pts = owned(pts, {n, 3});
+  auto a_dist = owned(dist, {n});
+  auto a_ids = owned(ids, {n});
+  auto a_bary = owned(bary, {n, 3});
+  {
+    nb::gil_scoped_release release;
+    index.query(points.data(), static_cast<int64_t>(n), h, max_distance, threads,
+                spatial::QueryOut{pts, dist, ids, bary});
+  }
+  return nb::make_tuple(a_pts, a_dist, a_ids, a_bary);
+}
+
+}  // namespace
+
 NB_MODULE(_core, m) {
-  m.doc() = "endorecon closest-point core (C++17)";
+  m.doc() = "endorecon closest-point core (C++17): five search strategies over one interface";
+
+  nb::class_<spatial::Index>(m, "Index", "A built closest-point search structure.")
+      .def("query", &query, "points"_a, "hints"_a = nb::none(), "max_distance"_a = INFINITY,
+           "threads"_a = 0,
+           "Closest things to `points` (N,3) float64 C-contiguous.\n\n"
+           "hints: (N,) int64 original indices (-1: none) whose distance seeds the bound.\n"
+           "Returns (points (N,3), distances (N,), ids (N,) int64, barycentric (N,3)); "
+           "misses (beyond max_distance) give inf / -1 / NaN.")
+      .def_prop_ro("size", &spatial::Index::size, "Number of things (faces or points).")
+      .def_prop_ro("nbytes", &spatial::Index::nbytes, "Bytes held by the structure.")
+      .def_prop_ro("n_nodes", [](const spatial::Index& i) { return i.stats().n_nodes; })
+      .def_prop_ro("depth", [](const spatial::Index& i) { return i.stats().depth; });
+
+  m.def("build_mesh", &build_mesh, "kind"_a, "vertices"_a, "faces"_a, "leaf_size"_a = 8,
+        "min_diag"_a = 0.0, "threads"_a = 0,
+        "Build a strategy ('linear', 'sphere', 'octree', 'kdtree', 'covtree') over a "
+        "triangle mesh: vertices (V,3) float64, faces (F,3) int64. The triangles are copied.");
+  m.def("build_points", &build_points, "kind"_a, "points"_a, "leaf_size"_a = 8,
+        "min_diag"_a = 0.0, "threads"_a = 0,
+        "Build a strategy over a point cloud (N,3) float64. The points are copied.");
+  m.def("default_threads", &spatial::default_threads, "Number of hardware threads.");
   m.def("build_info", []() { return std::string("endorecon spatial core, C++17"); });
 }

@@ -199,54 +199,96 @@ inline void bounding_sphere(const double* p0, const double* p1, const double* p2
   radius = std::sqrt(r2) * (1.0 + 1e-12);
 }
 
-// Eigen-decomposition of a symmetric 3x3 matrix by cyclic Jacobi rotations.
-// On return, `vecs` rows are unit eigenvectors sorted by decreasing eigenvalue and form a
-// right-handed rotation (rows: local x, y, z axes in world coordinates).
+// Principal frame of a symmetric positive semi-definite 3x3 matrix (a covariance).
+// On return, `vecs` rows are orthonormal, right-handed: row 0 is the eigenvector of the
+// largest eigenvalue (closed-form eigenvalues, eigenvector from cross products of the rows of
+// A - l1 I), rows 1 and 2 the eigenvectors of the 2x2 problem in the plane orthogonal to it.
+// vals: the eigenvalues for the three rows. Degenerate cases fall back to valid frames.
 inline void symmetric_eigen3(const double in[3][3], double vecs[3][3], double vals[3]) {
-  double a[3][3], v[3][3] = {{1, 0, 0}, {0, 1, 0}, {0, 0, 1}};
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) a[i][j] = in[i][j];
-  for (int sweep = 0; sweep < 50; ++sweep) {
-    const double off = std::fabs(a[0][1]) + std::fabs(a[0][2]) + std::fabs(a[1][2]);
-    const double diag = std::fabs(a[0][0]) + std::fabs(a[1][1]) + std::fabs(a[2][2]);
-    if (!(off > 1e-15 * diag)) break;
-    for (int p = 0; p < 2; ++p) {
-      for (int q = p + 1; q < 3; ++q) {
-        if (a[p][q] == 0.0) continue;
-        const double theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
-        const double t = (theta >= 0 ? 1.0 : -1.0) /
-                         (std::fabs(theta) + std::sqrt(theta * theta + 1.0));
-        const double cs = 1.0 / std::sqrt(t * t + 1.0), sn = t * cs;
-        for (int k = 0; k < 3; ++k) {  // A <- A J
-          const double akp = a[k][p], akq = a[k][q];
-          a[k][p] = cs * akp - sn * akq;
-          a[k][q] = sn * akp + cs * akq;
-        }
-        for (int k = 0; k < 3; ++k) {  // A <- J^T A
-          const double apk = a[p][k], aqk = a[q][k];
-          a[p][k] = cs * apk - sn * aqk;
-          a[q][k] = sn * apk + cs * aqk;
-        }
-        for (int k = 0; k < 3; ++k) {  // V <- V J (columns are eigenvectors)
-          const double vkp = v[k][p], vkq = v[k][q];
-          v[k][p] = cs * vkp - sn * vkq;
-          v[k][q] = sn * vkp + cs * vkq;
-        }
-      }
-    }
-  }
-  int order[3] = {0, 1, 2};
-  std::sort(order, order + 3, [&](int i, int j) { return a[i][i] > a[j][j]; });
-  for (int r = 0; r < 3; ++r) {
-    vals[r] = a[order[r]][order[r]];
-    for (int k = 0; k < 3; ++k) vecs[r][k] = v[k][order[r]];
-  }
-  if (!std::isfinite(vals[0])) {  // defensive: fall back to the identity frame
+  const double a00 = in[0][0], a11 = in[1][1], a22 = in[2][2];
+  const double a01 = in[0][1], a02 = in[0][2], a12 = in[1][2];
+  const double scale = std::fabs(a00) + std::fabs(a11) + std::fabs(a22) + std::fabs(a01) +
+                       std::fabs(a02) + std::fabs(a12);
+  auto identity = [&]() {
     for (int r = 0; r < 3; ++r)
       for (int k = 0; k < 3; ++k) vecs[r][k] = (r == k) ? 1.0 : 0.0;
-    return;
+    vals[0] = a00; vals[1] = a11; vals[2] = a22;
+  };
+  if (!(scale > 0.0) || !std::isfinite(scale)) return identity();
+  // Largest eigenvalue (trigonometric method for symmetric 3x3).
+  const double p1 = a01 * a01 + a02 * a02 + a12 * a12;
+  const double q = (a00 + a11 + a22) / 3.0;
+  const double b00 = a00 - q, b11 = a11 - q, b22 = a22 - q;
+  const double p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1;
+  const double p = std::sqrt(p2 / 6.0);
+  double l1 = q;
+  if (p > 1e-300) {
+    const double ip = 1.0 / p;
+    const double c00 = b00 * ip, c11 = b11 * ip, c22 = b22 * ip;
+    const double c01 = a01 * ip, c02 = a02 * ip, c12 = a12 * ip;
+    const double det = c00 * (c11 * c22 - c12 * c12) - c01 * (c01 * c22 - c12 * c02) +
+                       c02 * (c01 * c12 - c11 * c02);
+    const double r = std::max(-1.0, std::min(1.0, det / 2.0));
+    const double phi = std::acos(r) / 3.0;
+    l1 = q + 2.0 * p * std::cos(phi);
   }
-  cross3(vecs[0], vecs[1], vecs[2]);  // right-handed
+  // Eigenvector of l1: the largest cross product of two rows of (A - l1 I).
+  const double r0[3] = {a00 - l1, a01, a02}, r1[3] = {a01, a11 - l1, a12},
+               r2[3] = {a02, a12, a22 - l1};
+  double x01[3], x02[3], x12[3];
+  cross3(r0, r1, x01);
+  cross3(r0, r2, x02);
+  cross3(r1, r2, x12);
+  const double n01 = dot3(x01, x01), n02 = dot3(x02, x02), n12 = dot3(x12, x12);
+  double* best = x01;
+  double nb = n01;
+  if (n02 > nb) { best = x02; nb = n02; }
+  if (n12 > nb) { best = x12; nb = n12; }
+  double ex[3];
+  if (nb > 1e-30 * scale * scale * scale * scale) {
+    const double inv = 1.0 / std::sqrt(nb);
+    for (int i = 0; i < 3; ++i) ex[i] = best[i] * inv;
+  } else {
+    // l1 has multiplicity >= 2 (isotropic or flat-circular): any vector of the largest
+    // diagonal direction spans it well enough.
+    const int k = (a00 >= a11 && a00 >= a22) ? 0 : (a11 >= a22 ? 1 : 2);
+    ex[0] = ex[1] = ex[2] = 0.0;
+    ex[k] = 1.0;
+  }
+  // Orthonormal basis (u, w) of the plane orthogonal to ex.
+  double u[3];
+  {
+    const double t[3] = {std::fabs(ex[0]) < 0.6 ? 1.0 : 0.0,
+                         std::fabs(ex[0]) < 0.6 ? 0.0 : 1.0, 0.0};
+    double c[3];
+    cross3(ex, t, c);
+    const double inv = 1.0 / std::sqrt(dot3(c, c));
+    for (int i = 0; i < 3; ++i) u[i] = c[i] * inv;
+  }
+  double w[3];
+  cross3(ex, u, w);
+  // 2x2 problem in (u, w).
+  auto quad = [&](const double* x, const double* y) {
+    const double Ay[3] = {a00 * y[0] + a01 * y[1] + a02 * y[2],
+                          a01 * y[0] + a11 * y[1] + a12 * y[2],
+                          a02 * y[0] + a12 * y[1] + a22 * y[2]};
+    return dot3(x, Ay);
+  };
+  const double suu = quad(u, u), sww = quad(w, w), suw = quad(u, w);
+  const double theta = 0.5 * std::atan2(2.0 * suw, suu - sww);
+  const double cs = std::cos(theta), sn = std::sin(theta);
+  double ey[3];
+  for (int i = 0; i < 3; ++i) ey[i] = cs * u[i] + sn * w[i];
+  double ez[3];
+  cross3(ex, ey, ez);
+  for (int i = 0; i < 3; ++i) {
+    vecs[0][i] = ex[i];
+    vecs[1][i] = ey[i];
+    vecs[2][i] = ez[i];
+  }
+  vals[0] = l1;
+  vals[1] = quad(ey, ey);
+  vals[2] = quad(ez, ez);
 }
 
 }  // namespace spatial

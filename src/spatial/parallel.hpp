@@ -20,8 +20,8 @@ void parallel_for(int64_t n, int threads, int64_t chunk, F&& f) {
   if (threads <= 0) threads = default_threads();
   const int64_t n_chunks = (n + chunk - 1) / chunk;
   threads = static_cast<int>(std::min<int64_t>(threads, n_chunks));
-  if (threads <= 1) {
-    if (n > 0) f(int64_t(0), n);
+  if (threads <= 1) {  // same chunks as the threaded path: results do not depend on threads
+    for (int64_t b = 0; b < n; b += chunk) f(b, std::min(n, b + chunk));
     return;
   }
   std::atomic<int64_t> next{0};

@@ -21,6 +21,13 @@ struct BuildInput {
   const double* sort_point(int64_t i) const { return &sort[i * 3]; }
 };
 
+#ifdef SPATIAL_STATS
+inline thread_local int64_t g_thing_tests = 0, g_full_tests = 0, g_box_tests = 0;
+#define SPATIAL_COUNT(x) (++(x))
+#else
+#define SPATIAL_COUNT(x) ((void)0)
+#endif
+
 struct Hit {
   double d2;
   int64_t slot;
@@ -59,10 +66,12 @@ struct TriangleThings {
 
   // Updates `hit` when the thing in `slot` is strictly closer than hit.d2.
   inline void test(int64_t slot, const double* p, Hit& hit) const {
+    SPATIAL_COUNT(g_thing_tests);
     const double* t = &data[slot * STRIDE];
     // The distance to the plane is a lower bound on the distance to the triangle.
     const double s = (p[0] - t[0]) * t[9] + (p[1] - t[1]) * t[10] + (p[2] - t[2]) * t[11];
     if (s * s >= hit.d2) return;
+    SPATIAL_COUNT(g_full_tests);
     TriHit h;
     closest_on_triangle(p, t, t + 3, t + 6, t + 9, h);
     if (h.d2 < hit.d2) {

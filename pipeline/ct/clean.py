@@ -1,0 +1,136 @@
+"""Mesh clean-up and orientation of the CT surface.
+
+Merge duplicate vertices, drop degenerate and duplicate faces and unreferenced vertices, make
+the winding consistent per connected component, then orient every component so that its
+normals point INTO the lumen (the air side): a ray cast along a face normal into the lumen
+meets the opposite wall, one cast outward mostly escapes (works for closed and open tubes).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.errors import InputError
+from pipeline.log import get_logger
+
+log = get_logger(__name__)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals following the face winding (right-hand rule)."""
+    tri = vertices[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    vn = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(vn, faces[:, k], fn)
+    norm = np.linalg.norm(vn, axis=1, keepdims=True)
+    return vn / np.where(norm > 0, norm, 1.0)
+
+
+def lumen_votes(vertices: np.ndarray, faces: np.ndarray, face_ids: np.ndarray) -> np.ndarray:
+    """For the given faces: +1 when a ray along the face normal hits the mesh again, else -1."""
+    from pipeline._o3d import o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+    tri = vertices[faces[face_ids]]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    extent = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+    origin = tri.mean(axis=1) + n * 1e-4 * extent
+    rays = np.hstack([origin, n]).astype(np.float32)
+    hit = np.isfinite(scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy())
+    return np.where(hit, 1, -1)
+
+
+def clean_mesh(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    *,
+    max_nonmanifold_fraction: float = 0.05,
+    orient_rays: int = 400,
+    name: str = "mesh",
+    orient: bool = True,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Clean a triangle mesh and orient its faces towards the lumen.
+
+    With ``orient=False`` the winding is only made consistent; ``info["labels"]`` holds the
+    (F,) component label of every face for a later orientation.
+
+    Returns:
+        ``(vertices (V,3), faces (F,3), info)`` with info counts: ``merged_vertices``,
+        ``dropped_faces``, ``components``, ``flipped_components``, ``nonmanifold_edges``,
+        ``watertight``.
+
+    Raises:
+        InputError: nothing left after cleaning, or too many non-manifold edges.
+    """
+    import trimesh
+
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces, dtype=np.int64)
+    n_v0, n_f0 = len(V), len(F)
+    extent = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0))) if len(V) else 0.0
+    if extent <= 0:
+        raise InputError(f"{name}: all vertices coincide; the mesh is empty or degenerate")
+    # merge vertices that coincide to ~1e-9 of the extent (STL stores each triangle's corners)
+    q = np.round(V / (extent * 1e-9)).astype(np.int64)
+    _, first, inverse = np.unique(q, axis=0, return_index=True, return_inverse=True)
+    V = V[first]
+    F = inverse.reshape(-1)[F]
+    # degenerate (repeated corner or zero area) and duplicate faces
+    ok = (F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])
+    tri = V[F]
+    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    ok &= area2 > (extent * 1e-9) ** 2
+    F = F[ok]
+    if len(F):
+        _, uniq = np.unique(np.sort(F, axis=1), axis=0, return_index=True)
+        F = F[np.sort(uniq)]
+    if len(F) == 0:
+        raise InputError(f"{name}: no non-degenerate triangles left after cleaning; re-export the surface")
+    used = np.unique(F)
+    remap = np.full(len(V), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    V, F = V[used], remap[F]
+    # non-manifold edges
+    edges = np.sort(np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    n_nonmanifold = int((counts > 2).sum())
+    if n_nonmanifold > max_nonmanifold_fraction * len(counts):
+        raise InputError(
+            f"{name}: {n_nonmanifold} of {len(counts)} edges are shared by more than two faces "
+            "(non-manifold beyond repair); remesh the surface (e.g. MeshLab) and retry"
+        )
+    mesh = trimesh.Trimesh(V, F, process=False)
+    trimesh.repair.fix_winding(mesh)
+    F = np.asarray(mesh.faces, dtype=np.int64)
+    # orientation per connected component, by ray votes against the whole mesh
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(F))
+    rng = np.random.default_rng(seed)
+    flipped = 0
+    n_comp = int(labels.max()) + 1 if len(labels) else 0
+    picks, owner = [], []
+    for c in range(n_comp):
+        ids = np.flatnonzero(labels == c)
+        sel = ids if len(ids) <= orient_rays else rng.choice(ids, orient_rays, replace=False)
+        picks.append(sel)
+        owner.append(np.full(len(sel), c))
+    votes = lumen_votes(V, F, np.concatenate(picks)) if orient else np.ones(sum(map(len, picks)))
+    owner = np.concatenate(owner)
+    for c in range(n_comp):
+        if votes[owner == c].sum() < 0:
+            F[labels == c] = F[labels == c][:, ::-1]
+            flipped += 1
+    info = {
+        "merged_vertices": int(n_v0 - len(V)),
+        "dropped_faces": int(n_f0 - len(F)),
+        "components": n_comp,
+        "flipped_components": flipped,
+        "nonmanifold_edges": n_nonmanifold,
+        "watertight": bool(mesh.is_watertight),
+        "labels": labels,
+    }
+    log.debug("%s cleaned: %s", name, info)
+    return V, F, info

@@ -1,0 +1,237 @@
+"""Reading surface meshes: STL, PLY, OBJ, OFF (trimesh) and VTK legacy / VTP XML (own readers).
+
+Any of them may be gzipped (``name.stl.gz``). Coordinates are converted to millimetres with
+the ``units`` option.
+"""
+
+from __future__ import annotations
+
+import base64
+import gzip
+import io
+import re
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import InputError
+
+UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+MESH_SUFFIXES = (".stl", ".ply", ".obj", ".off", ".vtk", ".vtp")
+
+
+def mesh_suffix(path: Path) -> str:
+    """Lower-case suffix without a trailing ``.gz`` ('' when not a mesh)."""
+    name = path.name.lower()
+    if name.endswith(".gz"):
+        name = name[:-3]
+    suf = Path(name).suffix
+    return suf if suf in MESH_SUFFIXES else ""
+
+
+def _read_bytes(path: Path) -> bytes:
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"cannot read {path}: {exc.strerror}") from exc
+    if path.name.lower().endswith(".gz"):
+        try:
+            data = gzip.decompress(data)
+        except (OSError, EOFError) as exc:
+            raise InputError(f"{path} is not a valid gzip file ({exc}); decompress or re-export it") from exc
+    return data
+
+
+def load_ct_mesh(path: str | Path, units: str = "mm") -> tuple[np.ndarray, np.ndarray]:
+    """Read a surface mesh and return ``(vertices_mm (V,3) float64, faces (F,3) int64)``.
+
+    Polygons with more than three corners are fan-triangulated. No cleaning is done here (see
+    :func:`pipeline.ct.clean.clean_mesh`).
+
+    Raises:
+        InputError: unknown units or format, unreadable or empty file, non-finite coordinates.
+    """
+    path = Path(path)
+    if units not in UNIT_TO_MM:
+        raise InputError(f"unknown units {units!r} for {path}; use one of mm, cm, m")
+    if not path.is_file():
+        raise InputError(f"CT mesh {path} not found; check the path")
+    suf = mesh_suffix(path)
+    if not suf:
+        raise InputError(f"{path}: unsupported mesh format; use STL, PLY, OBJ, OFF, VTK or VTP (optionally .gz)")
+    data = _read_bytes(path)
+    try:
+        if suf == ".vtk":
+            V, F = _read_vtk_legacy(data)
+        elif suf == ".vtp":
+            V, F = _read_vtp(data)
+        else:
+            V, F = _read_trimesh(data, suf[1:])
+    except InputError:
+        raise
+    except Exception as exc:  # parsers raise anything on corrupt files
+        raise InputError(f"{path} could not be parsed as {suf[1:].upper()} ({type(exc).__name__}: {exc})") from exc
+    V = np.asarray(V, dtype=np.float64).reshape(-1, 3)
+    F = np.asarray(F, dtype=np.int64).reshape(-1, 3)
+    if len(V) == 0 or len(F) == 0:
+        raise InputError(f"{path} contains no triangles; export the airway surface as a triangle mesh")
+    if not np.isfinite(V).all():
+        raise InputError(f"{path} has {int((~np.isfinite(V)).any(axis=1).sum())} vertices with NaN/inf coordinates; re-export the mesh")
+    if F.min() < 0 or F.max() >= len(V):
+        raise InputError(f"{path} has faces that index missing vertices; the file is corrupt")
+    return V * UNIT_TO_MM[units], F
+
+
+def _read_trimesh(data: bytes, file_type: str):
+    import trimesh
+
+    m = trimesh.load(io.BytesIO(data), file_type=file_type, process=False, force="mesh")
+    return np.asarray(m.vertices), np.asarray(m.faces)
+
+
+def _fan(cells: list[np.ndarray]) -> np.ndarray:
+    tris = []
+    for c in cells:
+        for k in range(1, len(c) - 1):
+            tris.append((c[0], c[k], c[k + 1]))
+    return np.array(tris, dtype=np.int64).reshape(-1, 3)
+
+
+def _read_vtk_legacy(data: bytes):
+    """VTK legacy POLYDATA (ASCII or BINARY): POINTS and POLYGONS / TRIANGLE_STRIPS."""
+    head = data[:1024].decode("latin-1").splitlines()
+    if len(head) < 4 or not head[0].startswith("# vtk DataFile"):
+        raise InputError("not a VTK legacy file (missing '# vtk DataFile' header)")
+    binary = head[2].strip().upper() == "BINARY"
+    pos = 0
+    lines = []
+    for _ in range(4):
+        end = data.index(b"\n", pos)
+        lines.append(data[pos:end].decode("latin-1").strip())
+        pos = end + 1
+    if "POLYDATA" not in lines[3].upper():
+        raise InputError(f"VTK dataset {lines[3]!r} is not POLYDATA; save the surface as polydata")
+    points = None
+    cells: list[np.ndarray] = []
+    dtypes = {"float": ">f4", "double": ">f8", "int": ">i4", "vtktypeint64": ">i8", "long": ">i8"}
+
+    def next_line():
+        nonlocal pos
+        while pos < len(data):
+            end = data.find(b"\n", pos)
+            end = len(data) if end < 0 else end
+            line = data[pos:end].decode("latin-1").strip()
+            pos = end + 1
+            if line:
+                return line
+        return None
+
+    def read_numbers(n, dtype):
+        nonlocal pos
+        if binary:
+            dt = np.dtype(dtypes.get(dtype.lower(), ">f4"))
+            arr = np.frombuffer(data, dtype=dt, count=n, offset=pos)
+            pos += n * dt.itemsize
+            return arr.astype(np.float64 if dt.kind == "f" else np.int64)
+        vals: list[str] = []
+        while len(vals) < n:
+            line = next_line()
+            if line is None:
+                raise InputError("VTK file ends early")
+            vals += line.split()
+        return np.array(vals[:n], dtype=np.float64)
+
+    while (line := next_line()) is not None:
+        tok = line.split()
+        key = tok[0].upper()
+        if key == "POINTS":
+            n = int(tok[1])
+            points = read_numbers(3 * n, tok[2]).reshape(n, 3)
+        elif key in ("POLYGONS", "TRIANGLE_STRIPS"):
+            n, size = int(tok[1]), int(tok[2])
+            nxt = data[pos:pos + 40].decode("latin-1", "replace").split()
+            if nxt and nxt[0] == "OFFSETS":  # VTK >= 5.1 layout
+                dt = next_line().split()[1]
+                offsets = read_numbers(n, dt).astype(np.int64)
+                dt = next_line().split()[1]
+                conn = read_numbers(size, dt).astype(np.int64)
+                polys = [conn[a:b] for a, b in zip(offsets[:-1], offsets[1:])]
+            else:
+                flat = read_numbers(size, "int").astype(np.int64)
+                polys, i = [], 0
+                while i < len(flat):
+                    k = int(flat[i])
+                    polys.append(flat[i + 1:i + 1 + k])
+                    i += k + 1
+            if key == "TRIANGLE_STRIPS":
+                for s in polys:
+                    for k in range(len(s) - 2):
+                        cells.append(s[[k, k + 1, k + 2]] if k % 2 == 0 else s[[k + 1, k, k + 2]])
+            else:
+                cells += polys
+        elif key in ("POINT_DATA", "CELL_DATA"):
+            break
+        elif key in ("VERTICES", "LINES"):
+            n, size = int(tok[1]), int(tok[2])
+            read_numbers(size, "int")
+    if points is None:
+        raise InputError("VTK file has no POINTS")
+    return points, _fan(cells)
+
+
+def _vtp_array(el: ET.Element, appended: bytes | None, header_dtype: str) -> np.ndarray:
+    types = {"Float32": "<f4", "Float64": "<f8", "Int32": "<i4", "Int64": "<i8", "UInt32": "<u4", "UInt64": "<u8", "Int8": "<i1", "UInt8": "<u1"}
+    dt = np.dtype(types[el.get("type")])
+    fmt = el.get("format", "ascii")
+    hdt = np.dtype(header_dtype)
+    if fmt == "ascii":
+        return np.array((el.text or "").split(), dtype=dt)
+    if fmt == "binary":
+        raw = base64.b64decode("".join((el.text or "").split()))
+        n = int(np.frombuffer(raw[: hdt.itemsize], dtype=hdt)[0])
+        return np.frombuffer(raw[hdt.itemsize: hdt.itemsize + n], dtype=dt)
+    if fmt == "appended" and appended is not None:
+        off = int(el.get("offset", "0"))
+        n = int(np.frombuffer(appended[off: off + hdt.itemsize], dtype=hdt)[0])
+        return np.frombuffer(appended[off + hdt.itemsize: off + hdt.itemsize + n], dtype=dt)
+    raise InputError(f"unsupported VTP data format {fmt!r}")
+
+
+def _read_vtp(data: bytes):
+    """VTK XML PolyData (ascii, inline base64 binary or raw appended data; not compressed)."""
+    appended = None
+    m = re.search(rb"<AppendedData[^>]*>\s*_", data)
+    if m:
+        end = data.rfind(b"</AppendedData>")
+        appended = data[m.end(): end]
+        if b'encoding="base64"' in m.group(0):
+            appended = base64.b64decode(b"".join(appended.split()))
+        data = data[: m.start()] + b"</VTKFile>"
+    root = ET.fromstring(data)
+    if root.get("compressor"):
+        raise InputError("compressed VTP is not supported; save it uncompressed or as PLY/STL")
+    header = "<u8" if root.get("header_type") == "UInt64" else "<u4"
+    piece = root.find("./PolyData/Piece")
+    if piece is None:
+        raise InputError("VTP file has no PolyData/Piece")
+    pts = _vtp_array(piece.find("./Points/DataArray"), appended, header).astype(np.float64).reshape(-1, 3)
+    polys = piece.find("./Polys")
+    if polys is None:
+        raise InputError("VTP file has no Polys (triangles)")
+    arrays = {a.get("Name"): a for a in polys.findall("DataArray")}
+    conn = _vtp_array(arrays["connectivity"], appended, header).astype(np.int64)
+    offs = _vtp_array(arrays["offsets"], appended, header).astype(np.int64)
+    starts = np.concatenate([[0], offs[:-1]])
+    return pts, _fan([conn[a:b] for a, b in zip(starts, offs)])
+
+
+def save_mesh_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None) -> None:
+    """Write a binary PLY with optional vertex normals (via Open3D) to ``path`` (not atomic)."""
+    from pipeline._o3d import o3d
+
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)), o3d.utility.Vector3iVector(np.asarray(faces, np.int32)))
+    if normals is not None:
+        m.vertex_normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
+    if not o3d.io.write_triangle_mesh(str(path), m, write_ascii=False, write_vertex_normals=normals is not None):
+        raise OSError(f"Open3D could not write {path}")

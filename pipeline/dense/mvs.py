@@ -1,0 +1,359 @@
+"""Plane-sweep multi-view stereo in torch (CPU, or the same code on CUDA).
+
+For a reference view and its source views the sweep tests inverse-depth hypotheses: each
+hypothesis is a fronto-parallel plane, and the plane-induced homography maps reference pixels
+``p`` to source pixels ``K_s (R p~ + invd t)`` with ``p~ = K_r^-1 p``. The cost is a windowed
+normalised cross-correlation (box filters) of the reference and the warped source, computed for
+all hypotheses at once as a (D, H, W) tensor, averaged over the best ``k`` sources per pixel,
+winner-take-all with a parabola through the neighbouring hypotheses, then a second, per-pixel
+sweep around the first answer. Depth maps are filtered by NCC, texture and geometric consistency
+with neighbouring depth maps, and fused into one cloud of consistently seen points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from pipeline.dense.views import SparseModel, View
+
+
+def box(x: torch.Tensor, k: int) -> torch.Tensor:
+    """Mean over a k x k window of each slice of a (B, H, W) tensor (borders reflected).
+
+    On the CPU this runs OpenCV's running-sum box filter per slice (SIMD; ~30x faster than
+    ``avg_pool2d`` there); on other devices ``avg_pool2d``.
+    """
+    if x.device.type == "cpu" and x.dtype == torch.float32:
+        xn = x.contiguous().numpy()
+        out = np.empty_like(xn)
+        for i in range(xn.shape[0]):
+            cv2.boxFilter(xn[i], -1, (k, k), dst=out[i], normalize=True, borderType=cv2.BORDER_REFLECT_101)
+        return torch.from_numpy(out)
+    xp = F.pad(x.unsqueeze(1), (k // 2,) * 4, mode="reflect")
+    return F.avg_pool2d(xp, k, stride=1).squeeze(1)
+
+
+def relative_pose(ref: View, src: View) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) of ``src_from_ref``."""
+    T = src.cam_from_world @ np.linalg.inv(ref.cam_from_world)
+    return T[:3, :3], T[:3, 3]
+
+
+def pixel_grid(h: int, w: int, device) -> torch.Tensor:
+    """(3, H*W) homogeneous pixel centres in COLMAP convention (i + 0.5)."""
+    v, u = torch.meshgrid(
+        torch.arange(h, dtype=torch.float32, device=device) + 0.5,
+        torch.arange(w, dtype=torch.float32, device=device) + 0.5,
+        indexing="ij",
+    )
+    return torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(h * w, device=device)])
+
+
+@dataclass
+class DepthMap:
+    """Depth of one view at working resolution; 0 where invalid."""
+
+    depth: torch.Tensor
+    """(H, W) depth, SfM units (0 = none)."""
+    ncc: torch.Tensor
+    """(H, W) aggregated NCC of the answer."""
+
+
+class SweepLevel:
+    """The views of a :class:`SparseModel` at one resolution, ready for plane-sweep warps.
+
+    Source images are stored with a one-pixel NaN border and NaN outside their mask: a warp
+    that leaves the image or the mask samples NaN, which the box filters spread over the window
+    and the aggregation ignores (``fmax``), so no separate validity volume is needed.
+    """
+
+    def __init__(self, model: SparseModel, device: torch.device, scale: float = 1.0, window: int = 5):
+        self.model = model
+        self.device = device
+        self.window = window if window % 2 else window + 1
+        h0, w0 = model.views[0].shape
+        self.h, self.w = max(8, int(round(h0 * scale))), max(8, int(round(w0 * scale)))
+        sx, sy = self.w / w0, self.h / h0
+        self.K = []
+        self.gray, self.mask, self.padded = [], [], []
+        for v in model.views:
+            K = v.K.copy()
+            K[0] *= sx
+            K[1] *= sy
+            self.K.append(K)
+            g, m = v.gray, v.mask.astype(np.float32)
+            if (self.w, self.h) != (w0, h0):
+                g = cv2.resize(g, (self.w, self.h), interpolation=cv2.INTER_AREA)
+                m = cv2.resize(m, (self.w, self.h), interpolation=cv2.INTER_AREA)
+            valid = m > 0.999
+            self.gray.append(torch.from_numpy(np.ascontiguousarray(g)).to(device))
+            self.mask.append(torch.from_numpy(valid).to(device))
+            pad = np.full((self.h + 2, self.w + 2), np.nan, np.float32)
+            pad[1:-1, 1:-1] = np.where(valid, g, np.nan)
+            self.padded.append(torch.from_numpy(pad).to(device)[None, None])
+        self.pix = pixel_grid(self.h, self.w, device)
+        self._stats: dict = {}
+
+    def ref_stats(self, r: int):
+        """(image, window mean, window variance) of view ``r``, each (1, H, W)."""
+        if r not in self._stats:
+            I = self.gray[r][None]
+            mu = box(I, self.window)
+            var = (box(I * I, self.window) - mu * mu).clamp_min(0)
+            self._stats = {r: (I, mu, var)}
+        return self._stats[r]
+
+    def ncc_volume(self, r: int, s: int, invd: torch.Tensor) -> torch.Tensor:
+        """NCC of reference ``r`` and source ``s`` for hypotheses ``invd`` -> (D, H, W).
+
+        Args:
+            invd: (D, 1, 1) planes or (D, H, W) per-pixel inverse depths.
+
+        NaN where the window touches pixels outside the source image or mask.
+        """
+        ref, src = self.model.views[r], self.model.views[s]
+        R, t = relative_pose(ref, src)
+        h, w = self.h, self.w
+        # grid_sample coordinates of the padded source: g = 2 (u + 1) / (W + 2) - 1
+        S2G = np.array([[2.0 / (w + 2), 0, 2.0 / (w + 2) - 1], [0, 2.0 / (h + 2), 2.0 / (h + 2) - 1], [0, 0, 1]])
+        A = torch.from_numpy((S2G @ self.K[s] @ R @ np.linalg.inv(self.K[r])).astype(np.float32)).to(self.device)
+        b = torch.from_numpy((S2G @ self.K[s] @ t).astype(np.float32)).to(self.device)
+        D = invd.shape[0]
+        a = A @ self.pix  # (3, HW)
+        inv = invd.reshape(D, -1, 1)  # (D, HW or 1, 1)
+        z = (a[2][None, :, None] + inv * b[2]).clamp_(min=1e-6)  # behind the camera -> far outside
+        grid = (a[:2].T.contiguous()[None] + inv * b[:2]).div_(z).contiguous()  # (D, HW, 2)
+        S = F.grid_sample(self.padded[s], grid.view(1, D * h, w, 2), mode="bilinear", padding_mode="border", align_corners=False)
+        S = S.view(D, h, w)
+        I, muI, varI = self.ref_stats(r)
+        k = self.window
+        muS = box(S, k)
+        varS = box(S * S, k).sub_(muS * muS).clamp_(min=0)
+        cov = box(S.mul_(I), k).sub_(muS.mul_(muI))
+        return cov.div_(varS.mul_(varI).add_(1e-3).sqrt_())
+
+    def aggregate(self, r: int, sources: list[int], invd: torch.Tensor, num_best: int) -> torch.Tensor:
+        """Mean NCC over the ``num_best`` best sources per pixel and hypothesis, (D, H, W).
+
+        Invalid (NaN) sources count as NCC -1.
+        """
+        k = max(1, min(num_best, len(sources)))
+        if k == 1:
+            acc = None
+            for s in sources:
+                v = self.ncc_volume(r, s, invd)
+                acc = v if acc is None else torch.fmax(acc, v, out=acc)
+            return acc.nan_to_num_(-1.0)
+        if k == 2:  # running best two, elementwise (topk over a stacked volume is slow on CPU)
+            b1 = b2 = None
+            for s in sources:
+                v = self.ncc_volume(r, s, invd)
+                if b1 is None:
+                    b1 = v
+                    b2 = torch.full_like(v, float("nan"))
+                    continue
+                lo = torch.fmin(b1, v)
+                torch.fmax(b1, v, out=b1)
+                torch.fmax(b2, lo, out=b2)
+            return b1.nan_to_num_(-1.0).add_(b2.nan_to_num_(-1.0)).mul_(0.5)
+        vols = torch.stack([self.ncc_volume(r, s, invd) for s in sources]).nan_to_num_(-1.0)
+        return torch.topk(vols, k, dim=0).values.mean(0)
+
+
+def winner(score: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Winner-take-all over hypotheses with a parabola through the neighbours of the best.
+
+    Args:
+        score: (D, H, W), larger = better.
+
+    Returns:
+        (fractional index (H, W), best score (H, W), integer index (H, W)).
+    """
+    D = score.shape[0]
+    best, idx = score.max(0)
+    im = (idx - 1).clamp(0, D - 1)
+    ip = (idx + 1).clamp(0, D - 1)
+    sm = score.gather(0, im[None])[0]
+    sp = score.gather(0, ip[None])[0]
+    denom = sm - 2 * best + sp
+    off = torch.where(denom < -1e-6, 0.5 * (sm - sp) / denom.clamp(max=-1e-6), torch.zeros_like(denom))
+    off = torch.where((idx == 0) | (idx == D - 1), torch.zeros_like(off), off.clamp(-0.5, 0.5))
+    return idx.float() + off, best, idx
+
+
+class PlaneSweep:
+    """Coarse-to-fine plane sweep: fronto-parallel planes at a coarse level, then a per-pixel
+    sweep around the upsampled answer at full working resolution."""
+
+    def __init__(self, model: SparseModel, device: torch.device, window: int = 5, num_best: int = 2, coarse_scale: float = 0.5):
+        self.model = model
+        self.device = device
+        self.num_best = num_best
+        self.fine = SweepLevel(model, device, 1.0, window)
+        self.coarse = SweepLevel(model, device, coarse_scale, max(3, window)) if coarse_scale < 1 else self.fine
+        self.h, self.w = self.fine.h, self.fine.w
+
+    def depth(
+        self,
+        r: int,
+        sources: list[int],
+        depth_min: float,
+        depth_max: float,
+        num_hypotheses: int,
+        num_refine: int,
+        refine_steps: float,
+        min_ncc: float,
+        min_texture: float,
+    ) -> DepthMap:
+        """Depth map of view ``r`` from ``sources`` within [depth_min, depth_max]."""
+        inv_lo, inv_hi = 1.0 / depth_max, 1.0 / depth_min
+        D = num_hypotheses
+        step = (inv_hi - inv_lo) / (D - 1)
+        planes = torch.linspace(inv_lo, inv_hi, D, device=self.device).view(D, 1, 1)
+        score = self.coarse.aggregate(r, sources, planes, self.num_best)
+        frac, best, idx = winner(score)
+        inv = inv_lo + frac * step
+        at_edge = ((idx == 0) | (idx == D - 1)).float()
+        if self.coarse is not self.fine:
+            size = (self.fine.h, self.fine.w)
+            inv = F.interpolate(inv[None, None], size=size, mode="bilinear", align_corners=False)[0, 0]
+            best = F.interpolate(best[None, None], size=size, mode="bilinear", align_corners=False)[0, 0]
+            at_edge = F.interpolate(at_edge[None, None], size=size, mode="nearest")[0, 0]
+        at_edge = at_edge > 0.5
+        if num_refine > 1:
+            offs = torch.linspace(-refine_steps, refine_steps, num_refine, device=self.device) * step
+            rstep = float(offs[1] - offs[0])
+            invd_r = (inv[None] + offs.view(-1, 1, 1)).clamp_min(inv_lo * 0.5)
+            score_r = self.fine.aggregate(r, sources, invd_r, self.num_best)
+            frac_r, best, idx_r = winner(score_r)
+            inv = (inv - refine_steps * step + frac_r * rstep).clamp_min(inv_lo * 0.5)
+            at_edge |= (idx_r == 0) | (idx_r == num_refine - 1)
+        _, _, varI = self.fine.ref_stats(r)
+        ok = (best >= min_ncc) & ~at_edge & self.fine.mask[r] & (varI[0] >= min_texture**2)
+        depth = torch.where(ok, 1.0 / inv, torch.zeros_like(inv))
+        return DepthMap(depth=depth, ncc=torch.where(ok, best, torch.zeros_like(best)))
+
+
+@dataclass
+class FusedPoints:
+    xyz: np.ndarray
+    """(N, 3) world points, SfM units."""
+    rgb: np.ndarray
+    """(N, 3) uint8."""
+    normals: np.ndarray
+    """(N, 3) unit normals, towards the camera that saw the point."""
+    num_views: np.ndarray
+    """(N,) number of depth maps that agree (own view included)."""
+    max_angle_deg: np.ndarray
+    """(N,) largest angle between the rays of agreeing views."""
+
+
+def depth_normals(depth: torch.Tensor, Kinv: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
+    """(H, W, 3) camera-frame normals of a depth map, facing the camera (zeros where undefined)."""
+    h, w = depth.shape
+    X = (Kinv @ pix).T.reshape(h, w, 3) * depth[..., None]
+    dx = torch.zeros_like(X)
+    dy = torch.zeros_like(X)
+    dx[:, 1:-1] = X[:, 2:] - X[:, :-2]
+    dy[1:-1] = X[2:] - X[:-2]
+    n = torch.cross(dx, dy, dim=-1)
+    good = (depth > 0)
+    good[:, 1:-1] &= (depth[:, 2:] > 0) & (depth[:, :-2] > 0)
+    good[1:-1] &= (depth[2:] > 0) & (depth[:-2] > 0)
+    good[0] = good[-1] = False
+    good[:, 0] = good[:, -1] = False
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    flip = (n * X).sum(-1) > 0
+    n = torch.where(flip[..., None], -n, n)
+    return torch.where(good[..., None], n, torch.zeros_like(n))
+
+
+def fuse(
+    model: SparseModel,
+    depths: list[torch.Tensor],
+    neighbours: list[list[int]],
+    min_consistent: int,
+    max_reproj_px: float,
+    max_rel_depth: float,
+    device,
+) -> FusedPoints:
+    """Points of each depth map that at least ``min_consistent`` neighbouring maps confirm.
+
+    A pixel of view r with depth d is confirmed by view n when the point projects into n, the
+    depth of n there back-projects to a point that projects back into r within ``max_reproj_px``
+    of the pixel and with a depth within ``max_rel_depth`` x d. The fused point is the mean of
+    the confirming back-projections and the pixel's own point.
+    """
+    views = model.views
+    h, w = depths[0].shape
+    pix = pixel_grid(h, w, device)
+    out_xyz, out_rgb, out_n, out_cnt, out_ang = [], [], [], [], []
+    Ks = [torch.from_numpy(v.K.astype(np.float32)).to(device) for v in views]
+    Kinv = [torch.linalg.inv(K) for K in Ks]
+    Ts = [torch.from_numpy(v.cam_from_world.astype(np.float64)).to(device) for v in views]
+    for r, vr in enumerate(views):
+        d_r = depths[r].reshape(-1)
+        valid = d_r > 0
+        if valid.sum() == 0:
+            continue
+        Xr = (Kinv[r] @ pix) * d_r[None]  # (3, HW) camera r
+        Tr_inv = torch.linalg.inv(Ts[r])
+        Xw = (Tr_inv[:3, :3].float() @ Xr) + Tr_inv[:3, 3:].float()
+        acc = Xw.clone()
+        cnt = torch.ones(h * w, device=device)
+        cr = Tr_inv[:3, 3].float()
+        ray_r = Xw - cr[:, None]
+        ray_r = ray_r / ray_r.norm(dim=0, keepdim=True).clamp_min(1e-12)
+        max_cos_gap = torch.ones(h * w, device=device)
+        for n in neighbours[r]:
+            Tn = Ts[n].float()
+            Xn = Tn[:3, :3] @ Xw + Tn[:3, 3:]
+            zn = Xn[2]
+            xn = Ks[n] @ Xn
+            un = xn[0] / zn.clamp_min(1e-9)
+            vn = xn[1] / zn.clamp_min(1e-9)
+            grid = torch.stack([2 * un / w - 1, 2 * vn / h - 1], -1).view(1, 1, -1, 2)
+            dn = F.grid_sample(depths[n][None, None], grid, mode="nearest", padding_mode="zeros", align_corners=False).view(-1)
+            ok = valid & (zn > 0) & (dn > 0)
+            Xn2 = (Kinv[n] @ torch.stack([un, vn, torch.ones_like(un)])) * dn[None]
+            Tninv = torch.linalg.inv(Ts[n]).float()
+            Xw2 = Tninv[:3, :3] @ Xn2 + Tninv[:3, 3:]
+            Xr2 = Ts[r][:3, :3].float() @ Xw2 + Ts[r][:3, 3:].float()
+            xr2 = Ks[r] @ Xr2
+            zr2 = Xr2[2].clamp_min(1e-9)
+            err = torch.sqrt((xr2[0] / zr2 - pix[0]) ** 2 + (xr2[1] / zr2 - pix[1]) ** 2)
+            rel = (Xr2[2] - d_r).abs() / d_r.clamp_min(1e-12)
+            good = ok & (err < max_reproj_px) & (rel < max_rel_depth)
+            acc += torch.where(good[None], Xw2, torch.zeros_like(Xw2))
+            cnt += good.float()
+            cn = Tninv[:3, 3]
+            ray_n = Xw - cn[:, None]
+            ray_n = ray_n / ray_n.norm(dim=0, keepdim=True).clamp_min(1e-12)
+            cosang = (ray_r * ray_n).sum(0)
+            max_cos_gap = torch.where(good, torch.minimum(max_cos_gap, cosang), max_cos_gap)
+        keep = valid & (cnt >= 1 + min_consistent)
+        if keep.sum() == 0:
+            continue
+        nrm = depth_normals(depths[r], Kinv[r], pix).reshape(-1, 3)
+        nrm_w = nrm @ Tr_inv[:3, :3].float().T
+        rgb = torch.from_numpy(vr.color.reshape(-1, 3)).to(device)
+        out_xyz.append((acc / cnt[None])[:, keep].T.cpu().numpy())
+        out_rgb.append(rgb[keep].cpu().numpy())
+        out_n.append(nrm_w[keep].cpu().numpy())
+        out_cnt.append(cnt[keep].cpu().numpy().astype(np.int32))
+        out_ang.append(np.degrees(np.arccos(np.clip(max_cos_gap[keep].cpu().numpy(), -1, 1))))
+    if not out_xyz:
+        z = np.zeros((0, 3))
+        return FusedPoints(z, z.astype(np.uint8), z, np.zeros(0, np.int32), np.zeros(0))
+    return FusedPoints(
+        xyz=np.concatenate(out_xyz).astype(np.float64),
+        rgb=np.concatenate(out_rgb),
+        normals=np.concatenate(out_n).astype(np.float64),
+        num_views=np.concatenate(out_cnt),
+        max_angle_deg=np.concatenate(out_ang),
+    )

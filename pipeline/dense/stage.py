@@ -1,0 +1,341 @@
+"""Dense stage: depth maps, fusion, clean-up and a Poisson surface.
+
+Backends: COLMAP PatchMatch stereo + stereo fusion where ``pycolmap.has_cuda`` (it needs CUDA),
+else the torch plane sweep of :mod:`pipeline.dense.mvs` (CPU; the same code runs on CUDA).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.dense.config import DenseConfig
+from pipeline.errors import ConfigError, InputError, StageFailed
+from pipeline.io_utils import atomic_path, write_json
+from pipeline.log import get_logger, progress
+
+log = get_logger(__name__)
+
+PRESETS = {
+    "quality": {},
+    "fast": {"max_image_size_px": 160, "num_hypotheses": 32, "num_refine_hypotheses": 6, "ncc_window_px": 3, "poisson_depth": 7},
+}
+
+
+@dataclass
+class DenseResult:
+    """Outputs of the dense stage."""
+
+    cloud_path: Path
+    surface_path: Path | None
+    summary_path: Path
+    backend: str
+    num_points: int
+    num_raw_points: int
+    num_surface_vertices: int = 0
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+
+def resolve(cfg: DenseConfig) -> DenseConfig:
+    """``cfg`` with its preset applied ('quality' = the values as given, 'fast' = cheaper)."""
+    if cfg.preset not in PRESETS:
+        raise ConfigError(f"dense.preset {cfg.preset!r} unknown; use one of {', '.join(PRESETS)}")
+    if cfg.backend not in ("auto", "colmap", "torch"):
+        raise ConfigError(f"dense.backend {cfg.backend!r} unknown; use auto, colmap or torch")
+    if cfg.num_hypotheses < 3:
+        raise ConfigError("dense.num_hypotheses must be at least 3")
+    return dataclasses.replace(cfg, **PRESETS[cfg.preset])
+
+
+def _torch_device(name: str):
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("dense.device is 'cuda' but torch sees no CUDA device; use 'auto' or 'cpu'")
+    return torch.device(name)
+
+
+def torch_depth_and_fuse(cfg: DenseConfig, frames_dir: Path, sfm_dir: Path, timings: dict) -> tuple:
+    """Plane sweep per view, consistency filter and fusion; returns (FusedPoints, model, stats)."""
+    import torch
+
+    from pipeline.dense.mvs import PlaneSweep, fuse
+    from pipeline.dense.views import depth_range, load_model, select_sources
+
+    torch.set_num_threads(max(1, cfg.num_threads))
+    device = _torch_device(cfg.device)
+    t0 = time.perf_counter()
+    model = load_model(sfm_dir / "model", frames_dir, cfg.max_image_size_px)
+    sources = select_sources(model, cfg.num_sources, cfg.min_tri_angle_deg)
+    neighbours = select_sources(model, max(cfg.num_sources, 6), cfg.min_tri_angle_deg * 0.5)
+    timings["load_s"] = time.perf_counter() - t0
+    sweep = PlaneSweep(model, device, window=cfg.ncc_window_px, num_best=cfg.num_best_sources)
+    depths = []
+    per_view = []
+    t0 = time.perf_counter()
+    with torch.inference_mode():
+        for r in progress(range(len(model.views)), total=len(model.views), desc="plane sweep"):
+            rng = depth_range(model, r, cfg.depth_margin)
+            if rng is None or not sources[r]:
+                log.warning("dense: view %s has too few sparse points for a depth range; skipped", model.views[r].name)
+                depths.append(torch.zeros(sweep.h, sweep.w, device=device))
+                per_view.append({"name": model.views[r].name, "valid": 0})
+                continue
+            dm = sweep.depth(
+                r,
+                sources[r],
+                rng[0],
+                rng[1],
+                cfg.num_hypotheses,
+                cfg.num_refine_hypotheses,
+                cfg.refine_range_steps,
+                cfg.min_ncc,
+                cfg.min_texture,
+            )
+            depths.append(dm.depth)
+            per_view.append(
+                {
+                    "name": model.views[r].name,
+                    "sources": [model.views[s].name for s in sources[r]],
+                    "depth_range": [float(rng[0]), float(rng[1])],
+                    "valid": int((dm.depth > 0).sum()),
+                }
+            )
+        timings["depth_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        fused = fuse(
+            model,
+            depths,
+            neighbours,
+            cfg.min_consistent_views,
+            cfg.max_reproj_error_px,
+            cfg.max_rel_depth_diff,
+            device,
+        )
+        timings["fusion_s"] = time.perf_counter() - t0
+    valid_px = sum(v["valid"] for v in per_view)
+    if valid_px == 0:
+        raise StageFailed(
+            "dense",
+            f"every depth map is empty ({len(model.views)} views): no pixel reached NCC {cfg.min_ncc}; "
+            "the frames may be textureless or the SfM poses wrong (check sfm.json)",
+        )
+    stats = {"views": per_view, "num_depth_pixels": valid_px}
+    median_depth = float(np.median(np.concatenate([d[d > 0].cpu().numpy() for d in depths if (d > 0).any()])))
+    stats["median_depth"] = median_depth
+    stats["fx_work"] = float(model.views[0].K[0, 0])
+    return fused, model, stats
+
+
+def colmap_depth_and_fuse(cfg: DenseConfig, frames_dir: Path, sfm_dir: Path, out_dir: Path, timings: dict):
+    """COLMAP PatchMatch stereo + fusion (needs pycolmap built with CUDA).
+
+    Untested in this project's CI (no GPU); it follows COLMAP's documented workflow:
+    ``undistort_images`` -> ``patch_match_stereo`` -> ``stereo_fusion``.
+    """
+    import pycolmap
+
+    from pipeline.dense.mvs import FusedPoints
+    from pipeline.dense.views import load_model
+
+    if not pycolmap.has_cuda:
+        raise ConfigError("dense.backend 'colmap' needs pycolmap built with CUDA; use 'auto' or 'torch'")
+    work = out_dir / "colmap_mvs"
+    t0 = time.perf_counter()
+    pycolmap.undistort_images(str(work), str(sfm_dir / "model"), str(frames_dir / "images"))
+    # COLMAP's PatchMatch reads masks from stereo/masks? No: it uses the images only; apply the
+    # frames masks by blacking out invalid pixels, which PatchMatch then finds no match for.
+    import cv2
+
+    for p in (work / "images").glob("*.png"):
+        m = frames_dir / "masks" / p.name
+        if m.is_file():
+            img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            mk = cv2.imread(str(m), cv2.IMREAD_GRAYSCALE)
+            if img is not None and mk is not None and mk.shape == img.shape[:2]:
+                img[mk < 128] = 0
+                cv2.imwrite(str(p), img)
+    pm = pycolmap.PatchMatchOptions()
+    pm.max_image_size = cfg.max_image_size_px * 2
+    pm.geom_consistency = True
+    pm.filter = True
+    pycolmap.patch_match_stereo(str(work), options=pm)
+    timings["depth_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    fo = pycolmap.StereoFusionOptions()
+    fo.min_num_pixels = cfg.min_consistent_views + 1
+    fo.max_reproj_error = cfg.max_reproj_error_px * 2
+    fused_ply = work / "fused.ply"
+    rec = pycolmap.stereo_fusion(str(fused_ply), str(work), options=fo)
+    timings["fusion_s"] = time.perf_counter() - t0
+    from pipeline._o3d import o3d
+
+    pcd = o3d.io.read_point_cloud(str(fused_ply)) if fused_ply.is_file() else o3d.geometry.PointCloud()
+    n = len(pcd.points)
+    if n == 0:
+        # COLMAP's fusion silently writes an empty cloud when the depth maps are empty
+        raise StageFailed(
+            "dense",
+            f"COLMAP stereo fusion returned 0 points from {work / 'stereo' / 'depth_maps'}; the depth maps are "
+            "empty (textureless frames, wrong poses or masks); try dense.backend=torch",
+        )
+    xyz = np.asarray(pcd.points)
+    rgb = (np.asarray(pcd.colors) * 255).astype(np.uint8) if pcd.has_colors() else np.full((n, 3), 128, np.uint8)
+    nrm = np.asarray(pcd.normals) if pcd.has_normals() else np.zeros((n, 3))
+    model = load_model(sfm_dir / "model", frames_dir, cfg.max_image_size_px)
+    fused = FusedPoints(xyz, rgb, nrm, np.full(n, cfg.min_consistent_views + 1, np.int32), np.zeros(n))
+    return fused, model, {"num_depth_pixels": n, "median_depth": None, "fx_work": float(model.views[0].K[0, 0])}
+
+
+def clean_cloud(fused, model, cfg: DenseConfig, stats: dict):
+    """Open3D cloud: voxel grid (SfM units), statistical outliers removed, normals to cameras."""
+    from pipeline._o3d import o3d
+
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(fused.xyz)
+    pcd.colors = o3d.utility.Vector3dVector(fused.rgb.astype(np.float64) / 255.0)
+    has_normals = np.abs(fused.normals).sum() > 0
+    if has_normals:
+        pcd.normals = o3d.utility.Vector3dVector(fused.normals)
+    voxel = cfg.voxel_size
+    if voxel <= 0:
+        md = stats.get("median_depth")
+        if md is None:
+            d = np.linalg.norm(fused.xyz - fused.xyz.mean(0), axis=1)
+            md = float(np.median(d))
+        voxel = md / stats["fx_work"]
+    stats["voxel_size"] = float(voxel)
+    pcd = pcd.voxel_down_sample(voxel)
+    if cfg.outlier_neighbors > 0 and len(pcd.points) > cfg.outlier_neighbors * 2:
+        pcd, _ = pcd.remove_statistical_outlier(cfg.outlier_neighbors, cfg.outlier_std_ratio)
+    if not pcd.has_normals() or len(pcd.normals) != len(pcd.points):
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+    nrm = np.asarray(pcd.normals)
+    nn = np.linalg.norm(nrm, axis=1)
+    bad = nn < 0.5
+    if bad.any():
+        # points whose depth-map normal was undefined: estimate from neighbours
+        tmp = o3d.geometry.PointCloud(pcd)
+        tmp.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+        nrm = nrm.copy()
+        nrm[bad] = np.asarray(tmp.normals)[bad]
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True).clip(1e-12)
+    # orient towards the nearest camera centre
+    centers = np.array([v.center for v in model.views])
+    pts = np.asarray(pcd.points)
+    from scipy.spatial import cKDTree
+
+    _, ci = cKDTree(centers).query(pts)
+    flip = np.sum(nrm * (centers[ci] - pts), 1) < 0
+    nrm[flip] *= -1
+    pcd.normals = o3d.utility.Vector3dVector(nrm)
+    return pcd
+
+
+def poisson_surface(pcd, depth: int, trim_quantile: float):
+    """Screened Poisson mesh trimmed by density and to the cloud's bounding box."""
+    from pipeline._o3d import o3d
+
+    mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth, scale=1.1, linear_fit=False)
+    dens = np.asarray(dens)
+    if trim_quantile > 0 and len(dens):
+        mesh.remove_vertices_by_mask(dens < np.quantile(dens, trim_quantile))
+    bbox = pcd.get_axis_aligned_bounding_box()
+    mesh = mesh.crop(bbox)
+    mesh.remove_unreferenced_vertices()
+    mesh.compute_vertex_normals()
+    return mesh
+
+
+def run(cfg: DenseConfig, *, frames_dir: Path, sfm_dir: Path, out_dir: Path) -> DenseResult:
+    """Dense cloud and surface of the SfM model in ``sfm_dir``.
+
+    Args:
+        cfg: stage configuration (``preset`` applied first).
+        frames_dir: frames stage folder (``images/``, ``masks/``).
+        sfm_dir: sfm stage folder (``model/``).
+        out_dir: receives ``cloud.ply`` (SfM units, colours, normals), ``surface.ply``, ``dense.json``.
+
+    Raises:
+        StageFailed: empty depth maps or an empty fused cloud.
+    """
+    import pycolmap
+
+    from pipeline._o3d import o3d
+
+    cfg = resolve(cfg)
+    frames_dir, sfm_dir, out_dir = Path(frames_dir), Path(sfm_dir), Path(out_dir)
+    if not (sfm_dir / "model").is_dir():
+        raise InputError(f"{sfm_dir / 'model'} not found; run the sfm stage first")
+    backend = cfg.backend
+    if backend == "auto":
+        backend = "colmap" if pycolmap.has_cuda else "torch"
+    timings: dict[str, float] = {}
+    t_all = time.perf_counter()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log.info("dense: %s backend", backend)
+    if backend == "colmap":
+        fused, model, stats = colmap_depth_and_fuse(cfg, frames_dir, sfm_dir, out_dir, timings)
+    else:
+        fused, model, stats = torch_depth_and_fuse(cfg, frames_dir, sfm_dir, timings)
+    n_raw = len(fused.xyz)
+    if n_raw == 0:
+        raise StageFailed(
+            "dense",
+            f"no depth survived the consistency check ({stats['num_depth_pixels']} depth pixels, "
+            f"{cfg.min_consistent_views} agreeing views required); lower dense.min_consistent_views or "
+            "dense.min_ncc, or check the SfM poses",
+        )
+    t0 = time.perf_counter()
+    pcd = clean_cloud(fused, model, cfg, stats)
+    timings["cleanup_s"] = time.perf_counter() - t0
+    n = len(pcd.points)
+    if n == 0:
+        raise StageFailed("dense", f"clean-up removed all {n_raw} fused points; raise dense.outlier_std_ratio")
+    with atomic_path(out_dir / "cloud.ply") as tmp:
+        if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
+            raise StageFailed("dense", f"could not write {out_dir / 'cloud.ply'}")
+    surface_path = None
+    n_vert = 0
+    if cfg.poisson_depth > 0 and n >= 100:
+        t0 = time.perf_counter()
+        mesh = poisson_surface(pcd, cfg.poisson_depth, cfg.poisson_trim_quantile)
+        timings["surface_s"] = time.perf_counter() - t0
+        n_vert = len(mesh.vertices)
+        surface_path = out_dir / "surface.ply"
+        with atomic_path(surface_path) as tmp:
+            o3d.io.write_triangle_mesh(str(tmp), mesh)
+    timings["total_s"] = time.perf_counter() - t_all
+    summary = {
+        "backend": backend,
+        "num_views": len(model.views),
+        "width": int(model.views[0].shape[1]),
+        "height": int(model.views[0].shape[0]),
+        "num_depth_pixels": stats["num_depth_pixels"],
+        "num_fused_points": n_raw,
+        "num_points": n,
+        "num_surface_vertices": n_vert,
+        "voxel_size": stats.get("voxel_size"),
+        "units": "sfm (arbitrary scale)",
+        "timings_s": timings,
+        "config": dataclasses.asdict(cfg),
+        "views": stats.get("views", []),
+    }
+    summary_path = write_json(out_dir / "dense.json", summary)
+    log.info("dense: %d points (%d fused), %.1f s", n, n_raw, timings["total_s"])
+    return DenseResult(
+        cloud_path=out_dir / "cloud.ply",
+        surface_path=surface_path,
+        summary_path=summary_path,
+        backend=backend,
+        num_points=n,
+        num_raw_points=n_raw,
+        num_surface_vertices=n_vert,
+        timings_s=timings,
+    )

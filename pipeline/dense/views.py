@@ -1,0 +1,173 @@
+"""Views of an SfM model at the working resolution of the plane sweep (COLMAP pixel convention).
+
+COLMAP's continuous image coordinates put the centre of pixel ``(i, j)`` at ``(i + 0.5, j + 0.5)``;
+the dense stage keeps that convention throughout, so ``grid_sample(align_corners=False)`` takes
+``2 u / W - 1`` directly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.errors import InputError
+
+
+@dataclass
+class View:
+    """One registered keyframe at working resolution."""
+
+    name: str
+    K: np.ndarray
+    """3x3 intrinsics at working resolution (COLMAP convention)."""
+    cam_from_world: np.ndarray
+    """4x4 rigid transform, SfM units."""
+    gray: np.ndarray
+    """(H, W) float32 grey levels 0..255."""
+    color: np.ndarray
+    """(H, W, 3) uint8 RGB."""
+    mask: np.ndarray
+    """(H, W) bool valid pixels."""
+    point_ids: np.ndarray
+    """ids of the sparse points this view observes."""
+
+    @property
+    def center(self) -> np.ndarray:
+        R, t = self.cam_from_world[:3, :3], self.cam_from_world[:3, 3]
+        return -R.T @ t
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.gray.shape
+
+
+@dataclass
+class SparseModel:
+    views: list[View]
+    points: np.ndarray
+    """(P, 3) sparse points, SfM units."""
+    point_index: dict[int, int]
+    """COLMAP point3D id -> row of ``points``."""
+    colmap_size: tuple[int, int]
+    """(width, height) of the model's camera."""
+
+
+def load_model(model_dir: Path, frames_dir: Path, max_size_px: int) -> SparseModel:
+    """Read the COLMAP model and the keyframes/masks, resized to ``max_size_px`` (longer side)."""
+    import pycolmap
+
+    model_dir, frames_dir = Path(model_dir), Path(frames_dir)
+    if not (model_dir / "images.bin").is_file():
+        raise InputError(f"{model_dir} holds no COLMAP model (images.bin); run the sfm stage first")
+    rec = pycolmap.Reconstruction(str(model_dir))
+    ids = list(rec.points3D.keys())
+    points = np.array([rec.points3D[i].xyz for i in ids], np.float64).reshape(-1, 3)
+    point_index = {pid: k for k, pid in enumerate(ids)}
+    views = []
+    size = None
+    for image_id in sorted(rec.reg_image_ids(), key=lambda i: rec.image(i).name):
+        img = rec.image(image_id)
+        cam = rec.cameras[img.camera_id]
+        if cam.model_name not in ("PINHOLE", "SIMPLE_PINHOLE"):
+            raise InputError(f"{model_dir}: camera model {cam.model_name}; the dense stage needs undistorted PINHOLE images")
+        size = (cam.width, cam.height)
+        s = min(1.0, max_size_px / max(cam.width, cam.height)) if max_size_px > 0 else 1.0
+        w, h = max(8, int(round(cam.width * s))), max(8, int(round(cam.height * s)))
+        sx, sy = w / cam.width, h / cam.height
+        K = np.asarray(cam.calibration_matrix(), np.float64).copy()
+        K[0] *= sx
+        K[1] *= sy
+        T = np.eye(4)
+        T[:3, :4] = np.asarray(img.cam_from_world().matrix())
+        path = frames_dir / "images" / img.name
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise InputError(f"cannot read keyframe {path}; rerun the frames stage")
+        if (bgr.shape[1], bgr.shape[0]) != (cam.width, cam.height):
+            raise InputError(f"{path} is {bgr.shape[1]}x{bgr.shape[0]}, the SfM camera {cam.width}x{cam.height}")
+        mpath = frames_dir / "masks" / img.name
+        if mpath.is_file():
+            m = cv2.imread(str(mpath), cv2.IMREAD_GRAYSCALE) > 127
+        else:
+            m = np.ones(bgr.shape[:2], bool)
+        if (w, h) != (cam.width, cam.height):
+            bgr = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA)
+            m = cv2.resize(m.astype(np.uint8) * 255, (w, h), interpolation=cv2.INTER_AREA) >= 250
+        gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
+        pids = np.array([p.point3D_id for p in img.points2D if p.has_point3D()], np.int64)
+        views.append(
+            View(
+                name=Path(img.name).stem,
+                K=K,
+                cam_from_world=T,
+                gray=gray,
+                color=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
+                mask=m,
+                point_ids=pids,
+            )
+        )
+    if len(views) < 2:
+        raise InputError(f"{model_dir}: {len(views)} registered view(s); dense stereo needs at least 2")
+    return SparseModel(views=views, points=points, point_index=point_index, colmap_size=size)
+
+
+def select_sources(model: SparseModel, num_sources: int, min_angle_deg: float) -> list[list[int]]:
+    """Source views per view: most shared sparse points, weighted towards a useful baseline.
+
+    Score of a pair = shared points x min(1, (median triangulation angle / 5 deg)^2); pairs with a
+    median angle below ``min_angle_deg`` are skipped. Views sharing no points fall back to the
+    nearest camera centres.
+    """
+    views = model.views
+    sets = [set(v.point_ids.tolist()) for v in views]
+    centers = np.array([v.center for v in views])
+    out = []
+    for r, vr in enumerate(views):
+        scores = []
+        for s in range(len(views)):
+            if s == r:
+                continue
+            shared = sets[r] & sets[s]
+            if len(shared) < 3:
+                continue
+            P = model.points[[model.point_index[p] for p in shared if p in model.point_index]]
+            a = P - centers[r]
+            b = P - centers[s]
+            cosang = np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1) + 1e-12)
+            ang = np.degrees(np.median(np.arccos(np.clip(cosang, -1, 1))))
+            if ang < min_angle_deg:
+                continue
+            scores.append((len(shared) * min(1.0, (ang / 5.0) ** 2), s))
+        scores.sort(reverse=True)
+        chosen = [s for _, s in scores[:num_sources]]
+        if len(chosen) < min(num_sources, len(views) - 1):
+            dist = np.linalg.norm(centers - centers[r], axis=1)
+            for s in np.argsort(dist):
+                if len(chosen) >= num_sources:
+                    break
+                if s != r and s not in chosen:
+                    chosen.append(int(s))
+        out.append(chosen)
+    return out
+
+
+def depth_range(model: SparseModel, r: int, margin: float) -> tuple[float, float] | None:
+    """(min, max) depth of view ``r`` from its sparse points, widened by ``margin``; None if too few."""
+    v = model.views[r]
+    rows = [model.point_index[p] for p in v.point_ids.tolist() if p in model.point_index]
+    if len(rows) < 5:
+        return None
+    X = model.points[rows]
+    z = (X @ v.cam_from_world[:3, :3].T + v.cam_from_world[:3, 3])[:, 2]
+    z = z[z > 0]
+    if len(z) < 5:
+        return None
+    lo, hi = np.percentile(z, [1, 99])
+    inv_hi, inv_lo = 1.0 / lo, 1.0 / hi
+    span = inv_hi - inv_lo
+    inv_hi += margin * span + 0.0
+    inv_lo = max(inv_lo - margin * span, inv_lo * 0.25)
+    return 1.0 / inv_hi, 1.0 / inv_lo

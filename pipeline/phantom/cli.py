@@ -1,0 +1,64 @@
+"""``endorecon phantom``: generate the digital endoscopy phantom."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # pragma: no cover
+    import pipeline.config
+
+HELP = "generate a digital endoscopy phantom (video, intrinsics, CT volume, CT mesh, ground truth)"
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--size {text!r}: use WxH, e.g. 320x256") from None
+    if w < 16 or h < 16:
+        raise argparse.ArgumentTypeError(f"--size {text!r}: width and height must be at least 16")
+    return w, h
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--mesh", type=Path, action="append", default=None,
+                   help="airway surface file (STL, STL.gz, PLY, OBJ); repeat to merge patches, entry first "
+                        "(default: the procedural airway)")
+    p.add_argument("--units", choices=["mm", "cm", "m"], default="mm", help="units of --mesh (default mm)")
+    p.add_argument("--frames", type=int, default=None, help="number of frames (phantom.endoscope.frames)")
+    p.add_argument("--size", type=_size, default=None, metavar="WxH", help="image size, e.g. 320x256")
+    p.add_argument("--seed", type=int, default=None, help="random seed (phantom.seed)")
+    p.add_argument("--fisheye", action="store_true", help="OpenCV fisheye camera instead of pinhole")
+    p.add_argument("--bifurcation", action="store_true", help="procedural airway with one bifurcation")
+
+
+def apply_overrides(args: argparse.Namespace, cfg) -> None:
+    """Map the command-line options onto ``cfg`` (a PhantomConfig), in place."""
+    if args.frames is not None:
+        cfg.endoscope.frames = args.frames
+    if args.size is not None:
+        cfg.endoscope.width, cfg.endoscope.height = args.size
+    if args.seed is not None:
+        cfg.seed = args.seed
+    if args.fisheye:
+        cfg.endoscope.model = "OPENCV_FISHEYE"
+    if getattr(args, "bifurcation", False):
+        cfg.airway.bifurcation = True
+
+
+def main(args: argparse.Namespace, cfg: "pipeline.config.Config") -> int:
+    from pipeline.errors import InputError
+    from pipeline.phantom.generate import run
+
+    pcfg = cfg.phantom
+    apply_overrides(args, pcfg)
+    if args.frames is not None and args.frames < 1:
+        raise InputError("--frames must be at least 1")
+    res = run(pcfg, out_dir=args.out, mesh=args.mesh, mesh_units=args.units)
+    from pipeline.log import get_logger
+
+    get_logger(__name__).info("wrote %s (%d frames, %.1f mm path)", res.out_dir, res.n_frames, res.path_length_mm)
+    return 0

@@ -1,0 +1,295 @@
+"""Array API of the registration: :func:`register_points` -> :class:`Registration`.
+
+Stages: automatic initialisation (or a given transform / landmarks), batched coarse ICP over
+all candidates, refine of the best distinct few, fine ICP with robust inlier threshold and
+warm-started closest points, then an honest assessment (success, confidence, failure reason).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.log import get_logger
+from pipeline.register import init as ini
+from pipeline.register import matching as mt
+from pipeline.register import solvers as sv
+from pipeline.register.config import RegisterConfig
+from pipeline.register.icp import IcpOptions, run_icp
+
+log = get_logger(__name__)
+
+
+@dataclass
+class Registration:
+    """Result of :func:`register_points`."""
+
+    T_ct_from_cloud: np.ndarray
+    """4x4 similarity (scale included) mapping cloud points to CT mm."""
+    scale: float
+    """CT mm per cloud unit."""
+    rms_mm: float
+    """RMS distance of the inliers to the CT mesh (CT mm)."""
+    inlier_fraction: float
+    """Fraction of the cloud's points within the inlier threshold."""
+    inlier_threshold_mm: float
+    """Distance below which a point is an inlier (robust sigmas of the core residuals)."""
+    iterations: int
+    """Fine-stage iterations (subsample plus full resolution)."""
+    converged: bool
+    """The fine stage met the convergence test on the change of the transform."""
+    reason: str
+    """Why the fine stage stopped: 'converged', 'max_iterations', 'degenerate', ..."""
+    success: bool
+    """All checks passed: converged, inliers, relative RMS, scale range, margin."""
+    confidence: float
+    """0..1: relative margin of the trimmed residual over the best distinct alternative (1 when
+    no distinct alternative survived the search), 0 when a check failed."""
+    failure_reason: str
+    """Empty on success; otherwise the failed checks, '; '-separated."""
+    history: list[dict] = field(default_factory=list)
+    """Per-iteration records of the refine and fine stages."""
+    timings: dict = field(default_factory=dict)
+    """Seconds per stage: 'init', 'coarse', 'refine', 'fine', 'total'."""
+    candidates: int = 0
+    """Number of initial candidates of the automatic initialisation."""
+    relative_rms: float = float("nan")
+    """``rms_mm`` divided by the RMS radius of the aligned inliers."""
+    margin: float = 1.0
+    """Relative trimmed-residual margin to the runner-up (1 = no distinct runner-up)."""
+
+    def to_json(self) -> dict:
+        """JSON-ready dict (the ``registration.json`` fields)."""
+        return {
+            "T_ct_from_cloud": np.asarray(self.T_ct_from_cloud).tolist(),
+            "scale": self.scale,
+            "rms_mm": self.rms_mm,
+            "inlier_fraction": self.inlier_fraction,
+            "inlier_threshold_mm": self.inlier_threshold_mm,
+            "iterations": self.iterations,
+            "converged": self.converged,
+            "reason": self.reason,
+            "success": self.success,
+            "confidence": self.confidence,
+            "failure_reason": self.failure_reason,
+            "relative_rms": self.relative_rms,
+            "margin": self.margin,
+            "candidates": self.candidates,
+            "history": self.history,
+            "timings": self.timings,
+        }
+
+
+def landmark_transform(cloud_landmarks: np.ndarray, ct_landmarks: np.ndarray, with_scale: bool = True) -> np.ndarray:
+    """Similarity from >= 3 paired landmarks (cloud units -> CT mm), Umeyama least squares."""
+    a = np.asarray(cloud_landmarks, dtype=np.float64).reshape(-1, 3)
+    b = np.asarray(ct_landmarks, dtype=np.float64).reshape(-1, 3)
+    if len(a) != len(b) or len(a) < 3:
+        raise ValueError(f"need >= 3 paired landmarks, got {len(a)} and {len(b)}")
+    return sv.umeyama(a, b, with_scale=with_scale)
+
+
+def _subsample(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
+    if k <= 0 or k >= n:
+        return np.arange(n)
+    return np.sort(rng.choice(n, size=k, replace=False))
+
+
+def register_points(
+    points: np.ndarray,
+    tree,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    cfg: RegisterConfig | None = None,
+    *,
+    T_init: np.ndarray | None = None,
+    target: mt.Target | None = None,
+) -> Registration:
+    """Similarity registration of a point cloud to a triangle mesh.
+
+    Args:
+        points: (N,3) cloud in its own (arbitrary, unscaled) units.
+        tree: ``pipeline.spatial.CovarianceTree`` over ``vertices``/``faces``.
+        vertices: (V,3) CT mesh vertices in mm.
+        faces: (F,3) triangles.
+        cfg: options (defaults when None).
+        T_init: optional 4x4 initial ``T_ct_from_cloud``; skips the automatic search.
+        target: a prepared :class:`~pipeline.register.matching.Target` to reuse across calls.
+
+    Returns:
+        :class:`Registration`; ``success`` is False (with ``failure_reason``) when the result
+        cannot be trusted. Raises ``ValueError`` on fewer than 10 finite points.
+
+    Example:
+        >>> reg = register_points(cloud, CovarianceTree(V, F), V, F)
+        >>> aligned = cloud @ reg.T_ct_from_cloud[:3, :3].T + reg.T_ct_from_cloud[:3, 3]
+    """
+    cfg = cfg or RegisterConfig()
+    t_start = time.perf_counter()
+    P = np.asarray(points, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3:
+        raise ValueError(f"points must be (N,3), got {P.shape}")
+    P = P[np.all(np.isfinite(P), axis=1)]
+    if len(P) < 10:
+        raise ValueError(f"need at least 10 finite points, got {len(P)}")
+    if cfg.method not in ("point_to_plane", "point_to_point"):
+        raise ValueError(f"method must be 'point_to_plane' or 'point_to_point', got {cfg.method!r}")
+    threads = cfg.threads or None
+    rng = np.random.default_rng(cfg.seed)
+    if target is None:
+        target = mt.Target.from_mesh(vertices, faces, tree, seed=cfg.seed)
+    timings: dict[str, float] = {}
+    history: list[dict] = []
+    centre = P.mean(axis=0)
+    cloud_radius = float(np.sqrt(np.mean(np.sum((P - centre) ** 2, axis=1))))
+
+    refine_opts = IcpOptions(
+        iterations=cfg.refine_iterations,
+        metric=cfg.method,
+        weighting="trim",
+        trim_fraction=cfg.trim_fraction,
+        with_scale=cfg.estimate_scale,
+        threads=threads,
+        rotation_tol_deg=cfg.rotation_tol_deg * 10,
+        translation_tol=cfg.translation_tol * 10,
+        stage="refine",
+    )
+    idx_ref = _subsample(len(P), cfg.refine_points, rng)
+    P_ref = P[idx_ref]
+    n_candidates = 0
+    margin = 1.0
+    if T_init is None:
+        t0 = time.perf_counter()
+        idx_c = _subsample(len(P), cfg.coarse_points, rng)
+        Ts, s_nom = ini.candidate_transforms(
+            P[idx_c], target, positions=cfg.positions, roll_samples=cfg.roll_samples,
+            so3=cfg.so3_samples, scale_factors=list(cfg.scale_factors), seed=cfg.seed,
+        )
+        n_candidates = len(Ts)
+        # matches farther than the cloud's thickness (at the largest nominal scale) are
+        # rejected by the coarse rounds: right candidates keep theirs, far-off ones are cheap
+        bound = float(np.max(s_nom) * ini.principal_frame(P[idx_c]).thickness)
+        timings["init"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        Ts, scores = ini.batched_coarse_icp(
+            P[idx_c], target, Ts, s_nom, iterations=cfg.coarse_iterations,
+            trim_fraction=cfg.trim_fraction, with_scale=cfg.estimate_scale, threads=threads,
+            max_distance=bound,
+        )
+        order = np.argsort(scores)[: cfg.coarse_keep]
+        Ts, s_nom = Ts[order], s_nom[order]
+        idx_c2 = _subsample(len(P), cfg.coarse2_points, rng)
+        Ts, scores = ini.batched_coarse_icp(
+            P[idx_c2], target, Ts, s_nom, iterations=cfg.coarse2_iterations,
+            trim_fraction=cfg.trim_fraction, with_scale=cfg.estimate_scale, threads=threads,
+            max_distance=bound,
+        )
+        timings["coarse"] = time.perf_counter() - t0
+        # refine the best distinct few
+        t0 = time.perf_counter()
+        picked: list[np.ndarray] = []
+        for i in np.argsort(scores):
+            s_i = np.cbrt(np.linalg.det(Ts[i][:3, :3]))
+            if all(ini.distinct(Ts[i], T, P_ref, 0.05 * cloud_radius * s_i) for T in picked):
+                picked.append(Ts[i])
+            if len(picked) >= cfg.refine_candidates:
+                break
+        refined = []
+        for T in picked:
+            out = run_icp(P_ref, target, T, refine_opts)
+            s_o = np.cbrt(np.linalg.det(out.T[:3, :3]))
+            refined.append((out.trimmed_rms_mm / s_o, out))
+        refined.sort(key=lambda r: r[0])
+        best_score, best = refined[0]
+        for score, out in refined[1:]:
+            s_b = np.cbrt(np.linalg.det(best.T[:3, :3]))
+            if ini.distinct(out.T, best.T, P_ref, 0.05 * cloud_radius * s_b):
+                margin = float((score - best_score) / max(score, 1e-300))
+                break
+        history += best.history
+        T_start = best.T
+        timings["refine"] = time.perf_counter() - t0
+    else:
+        t0 = time.perf_counter()
+        out = run_icp(P_ref, target, np.asarray(T_init, dtype=np.float64), refine_opts)
+        history += out.history
+        T_start = out.T
+        timings["refine"] = time.perf_counter() - t0
+
+    # fine stage: robust threshold, warm-started closest points, then full resolution
+    t0 = time.perf_counter()
+    fine_opts = IcpOptions(
+        iterations=cfg.max_iterations,
+        metric=cfg.method,
+        weighting="sigma",
+        inlier_sigma=cfg.inlier_sigma,
+        max_distance_mm=cfg.max_distance_mm,
+        with_scale=cfg.estimate_scale,
+        rotation_tol_deg=cfg.rotation_tol_deg,
+        translation_tol=cfg.translation_tol,
+        threads=threads,
+        stage="fine",
+    )
+    idx_f = _subsample(len(P), cfg.fine_points, rng)
+    fine = run_icp(P[idx_f], target, T_start, fine_opts)
+    history += fine.history
+    iterations = fine.iterations
+    converged, reason = fine.converged, fine.reason
+    if len(idx_f) < len(P) and cfg.full_iterations > 0:
+        full_opts = IcpOptions(**{**fine_opts.__dict__, "iterations": cfg.full_iterations, "stage": "full"})
+        full = run_icp(P, target, fine.T, full_opts)
+        history += full.history
+        iterations += full.iterations
+        if full.converged or full.iterations == cfg.full_iterations:
+            # converged on the subsample; the full-resolution polish keeps that verdict unless
+            # it diverged
+            converged = converged and full.reason in ("converged", "max_iterations")
+        else:
+            converged, reason = False, full.reason
+        fine = full
+    timings["fine"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t_start
+
+    # assessment
+    T = fine.T
+    scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
+    m = fine.matches
+    keep = m.weights > 0
+    aligned = sv.apply(T, P[idx_f] if len(m.distances) != len(P) else P)
+    inl = aligned[keep]
+    inl_radius = float(np.sqrt(np.mean(np.sum((inl - inl.mean(axis=0)) ** 2, axis=1)))) if keep.sum() > 3 else 0.0
+    rel_rms = fine.rms_mm / max(inl_radius, 1e-300)
+    failures = []
+    if not converged:
+        failures.append(f"did not converge ({reason})")
+    if fine.inlier_fraction < cfg.min_inlier_fraction:
+        failures.append(f"inlier fraction {fine.inlier_fraction:.2f} < {cfg.min_inlier_fraction}")
+    if not (rel_rms <= cfg.max_relative_rms):
+        failures.append(f"RMS {fine.rms_mm:.3g} mm is {rel_rms:.3f} of the cloud radius > {cfg.max_relative_rms}")
+    if not (cfg.min_scale <= scale <= cfg.max_scale):
+        failures.append(f"scale {scale:.3g} outside [{cfg.min_scale}, {cfg.max_scale}]")
+    if margin < cfg.min_margin:
+        failures.append(f"ambiguous: a distinct alternative fits within {margin:.0%} of the best")
+    success = not failures
+    reg = Registration(
+        T_ct_from_cloud=T,
+        scale=scale,
+        rms_mm=fine.rms_mm,
+        inlier_fraction=fine.inlier_fraction,
+        inlier_threshold_mm=m.threshold_mm,
+        iterations=iterations,
+        converged=converged,
+        reason=reason,
+        success=success,
+        confidence=float(np.clip(margin, 0.0, 1.0)) if success else 0.0,
+        failure_reason="; ".join(failures),
+        history=history,
+        timings=timings,
+        candidates=n_candidates,
+        relative_rms=float(rel_rms),
+        margin=margin,
+    )
+    log.debug("registration: %s", {k: v for k, v in reg.to_json().items() if k != "history"})
+    return reg

@@ -1,0 +1,541 @@
+"""The ``report`` stage: error maps, statistics, plots and ``report.html``.
+
+With a CT mesh, everything is measured in the CT frame in millimetres: the cloud (and surface,
+camera centres) are mapped by ``T_ct_from_cloud`` from ``registration.json`` (a similarity, scale
+included), or taken as already in CT mm when no registration is given. Without a CT mesh the
+report shows the reconstruction alone, in SfM units.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import InputError
+from pipeline.io_utils import atomic_path, read_json, require_file, write_json, write_text
+from pipeline.log import get_logger
+from pipeline.report.config import ReportConfig
+from pipeline.report.errormap import (
+    SIGN_CONVENTION,
+    coverage_distances,
+    signed_distances,
+    vertex_areas,
+    vertex_normals,
+)
+from pipeline.report.ply import PlyData, read_ply, write_ply
+from pipeline.report.stats import (
+    cloud_statistics,
+    coverage_metrics,
+    distance_metrics,
+    histogram,
+    path_length,
+)
+
+log = get_logger(__name__)
+
+SIGNED_CMAP = ("turbo", "Turbo")
+"""(matplotlib, plotly) colour maps of signed distances: red = lumen side, green = on the wall, blue = behind it."""
+COVERAGE_CMAP = ("viridis", "Viridis")
+"""(matplotlib, plotly) colour maps of coverage distances: dark = covered, yellow = far."""
+
+
+@dataclass
+class ReportResult:
+    """Paths written by :func:`run` (None where not produced) and headline numbers."""
+
+    out_dir: Path
+    report_html: Path
+    metrics_json: Path
+    histogram_csv: Path
+    mode: str
+    """'ct' (error maps against a CT mesh) or 'reconstruction_only'."""
+    aligned_cloud_ply: Path | None = None
+    aligned_surface_ply: Path | None = None
+    ct_vtk: Path | None = None
+    errors_csv: Path | None = None
+    colored_plys: list[Path] = field(default_factory=list)
+    pngs: list[Path] = field(default_factory=list)
+    rms_mm: float | None = None
+    median_mm: float | None = None
+    p95_mm: float | None = None
+    inlier_fraction: float | None = None
+    coverage_percent: float | None = None
+    seconds: float = 0.0
+
+
+# ---------------------------------------------------------------------------------------------- inputs
+
+
+def load_registration(path: Path) -> dict:
+    """Read ``registration.json``; validate ``T_ct_from_cloud`` (4x4 similarity)."""
+    reg = read_json(path)
+    T = np.asarray(reg.get("T_ct_from_cloud"), dtype=np.float64) if "T_ct_from_cloud" in reg else None
+    if T is None or T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise InputError(f"{path}: 'T_ct_from_cloud' must be a finite 4x4 matrix; rerun the register stage")
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
+        raise InputError(f"{path}: last row of T_ct_from_cloud must be [0, 0, 0, 1]")
+    s = float(np.cbrt(np.linalg.det(T[:3, :3])))
+    if not s > 0:
+        raise InputError(f"{path}: T_ct_from_cloud has a non-positive determinant (a reflection or collapse)")
+    reg["T_ct_from_cloud"] = T
+    reg.setdefault("scale", s)
+    return reg
+
+
+def load_cameras(path: Path) -> tuple[np.ndarray, list[str]]:
+    """Camera centres (K, 3) and image names from ``cameras.json``, in the file's order."""
+    data = read_json(path)
+    images = data.get("images") if isinstance(data, dict) else None
+    if not isinstance(images, list):
+        raise InputError(f"{path}: expected {{'images': [...]}}; rerun the sfm stage")
+    centres, names = [], []
+    for i, im in enumerate(images):
+        if "center" in im:
+            c = np.asarray(im["center"], np.float64)
+        elif "cam_from_world" in im:
+            M = np.asarray(im["cam_from_world"], np.float64).reshape(4, 4)
+            c = -M[:3, :3].T @ M[:3, 3]
+        else:
+            raise InputError(f"{path}: image {i} has neither 'center' nor 'cam_from_world'")
+        centres.append(c)
+        names.append(str(im.get("name", i)))
+    return np.asarray(centres, np.float64).reshape(-1, 3), names
+
+
+def apply_similarity(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``T[:3, :3] @ p + T[:3, 3]`` for each row of ``points``."""
+    return np.asarray(points, np.float64) @ T[:3, :3].T + T[:3, 3]
+
+
+def _rotate_normals(T: np.ndarray, normals: np.ndarray | None) -> np.ndarray | None:
+    if normals is None:
+        return None
+    n = normals @ T[:3, :3].T
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+
+
+def decimate(vertices: np.ndarray, faces: np.ndarray, max_faces: int, values: dict[str, np.ndarray] | None = None):
+    """Quadric decimation to at most ``max_faces`` triangles; vertex arrays follow the nearest old vertex.
+
+    Returns ``(vertices, faces, values)``; the input unchanged when already small enough.
+    """
+    values = values or {}
+    if len(faces) <= max_faces:
+        return vertices, faces, values
+    from scipy.spatial import cKDTree
+
+    from pipeline._o3d import o3d
+
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(faces.astype(np.int32)))
+    m = m.simplify_quadric_decimation(target_number_of_triangles=int(max_faces))
+    m.remove_unreferenced_vertices()
+    v2 = np.asarray(m.vertices)
+    f2 = np.asarray(m.triangles).astype(np.int64)
+    _, idx = cKDTree(vertices).query(v2)
+    return v2, f2, {k: np.asarray(a)[idx] for k, a in values.items()}
+
+
+def _subsample(n: int, k: int, seed: int) -> np.ndarray:
+    if n <= k:
+        return np.arange(n)
+    return np.sort(np.random.default_rng(seed).choice(n, size=k, replace=False))
+
+
+# ---------------------------------------------------------------------------------------------- writers
+
+
+def _write_csv(path: Path, header: list[str], columns: list[np.ndarray], fmts: list[str]) -> Path:
+    data = np.column_stack([np.asarray(c, np.float64) for c in columns]) if columns and len(columns[0]) else None
+    with atomic_path(path) as tmp:
+        with open(tmp, "w") as fh:
+            fh.write(",".join(header) + "\n")
+            if data is not None:
+                np.savetxt(fh, data, fmt=fmts, delimiter=",")
+    return path
+
+
+def _write_histogram_csv(path: Path, quantity: str, hist) -> Path:
+    lines = ["quantity,bin_lo,bin_hi,count,fraction"]
+    for lo, hi, c, f in zip(hist.lo, hist.hi, hist.counts, hist.fractions):
+        lines.append(f"{quantity},{lo:.6g},{hi:.6g},{int(c)},{f:.6g}")
+    return write_text(path, "\n".join(lines) + "\n")
+
+
+def _rgb8(rgb01: np.ndarray) -> np.ndarray:
+    return np.clip(np.round(np.asarray(rgb01) * 255), 0, 255).astype(np.uint8)
+
+
+# ---------------------------------------------------------------------------------------------- run
+
+
+def run(
+    cfg: ReportConfig,
+    *,
+    out_dir: Path,
+    cloud: Path,
+    ct_mesh: Path | None = None,
+    registration: Path | None = None,
+    surface: Path | None = None,
+    cameras: Path | None = None,
+    extra_metrics: dict | None = None,
+) -> ReportResult:
+    """Write error maps, statistics, plots and ``report.html`` into ``out_dir``.
+
+    Args:
+        cfg: report configuration.
+        out_dir: output folder (created).
+        cloud: dense cloud PLY in SfM units (colours/normals/scalars kept).
+        ct_mesh: CT mesh PLY in mm with vertex normals into the lumen; None: reconstruction-only report.
+        registration: ``registration.json`` with ``T_ct_from_cloud``; None with a CT mesh: the cloud
+            is already in CT mm.
+        surface: Poisson mesh PLY (SfM units), optional.
+        cameras: ``cameras.json`` (SfM units), optional.
+        extra_metrics: shown in the report and merged into ``metrics.json`` (top level; a key that
+            clashes with a report key is stored as ``extra_<key>``).
+
+    Returns:
+        :class:`ReportResult`.
+
+    Raises:
+        InputError: a missing or unreadable input (the message names it).
+    """
+    t0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cloud_data = read_ply(require_file(cloud, "cloud"))
+    if len(cloud_data.vertices) == 0:
+        raise InputError(f"{cloud} has no points; the dense stage produced an empty cloud")
+    surf_data = read_ply(require_file(surface, "surface")) if surface is not None else None
+    if surf_data is not None and (surf_data.faces is None or len(surf_data.faces) == 0):
+        log.warning("surface %s has no triangles; ignored", surface)
+        surf_data = None
+    centres, names = load_cameras(require_file(cameras, "cameras")) if cameras is not None else (np.zeros((0, 3)), [])
+    reg = load_registration(require_file(registration, "registration")) if registration is not None else None
+    if ct_mesh is None:
+        res = _run_reconstruction_only(cfg, out_dir, cloud_data, surf_data, centres, names, reg, extra_metrics)
+    else:
+        ct = read_ply(require_file(ct_mesh, "CT mesh"))
+        if ct.faces is None or len(ct.faces) == 0:
+            raise InputError(f"{ct_mesh} has no triangles; the CT target must be a surface mesh (PLY, mm)")
+        res = _run_ct(cfg, out_dir, cloud_data, surf_data, centres, names, reg, ct, Path(ct_mesh), extra_metrics)
+    res.seconds = time.perf_counter() - t0
+    summary = {k: (str(v) if isinstance(v, Path) else [str(x) for x in v] if isinstance(v, list) else v)
+               for k, v in asdict(res).items()}
+    write_json(out_dir / "report.json", summary)
+    log.info("report written to %s (%.1f s)", res.report_html, res.seconds)
+    return res
+
+
+def signed_color_range(cfg: ReportConfig, signed_mm: np.ndarray) -> float:
+    """Half-range (mm) of the signed-distance colour scale (see ``ReportConfig.signed_color_range_mm``)."""
+    if cfg.signed_color_range_mm > 0:
+        return float(cfg.signed_color_range_mm)
+    if len(signed_mm) == 0:
+        return float(cfg.max_distance_mm)
+    r = np.ceil(np.percentile(np.abs(signed_mm), 95) / 0.5) * 0.5
+    return float(min(max(r, 0.5), cfg.max_distance_mm))
+
+
+def _merge_extra(metrics: dict, extra: dict | None) -> None:
+    for k, v in (extra or {}).items():
+        metrics[f"extra_{k}" if k in metrics else k] = v
+
+
+def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, ct: PlyData, ct_path, extra):
+    from pipeline.report import html as H
+    from pipeline.report import render as R
+
+    T = reg["T_ct_from_cloud"] if reg is not None else np.eye(4)
+    scale = float(reg["scale"]) if reg is not None else 1.0
+    V, F = ct.vertices, ct.faces
+    if ct.normals is None or not np.all(np.isfinite(ct.normals)):
+        log.warning("%s has no vertex normals; using the winding (sign is right only if it faces the lumen)", ct_path)
+        N = vertex_normals(V, F)
+    else:
+        N = ct.normals
+    maxd = float(cfg.max_distance_mm)
+
+    pts = apply_similarity(T, cloud_data.vertices)
+    cloud_normals = _rotate_normals(T, cloud_data.normals)
+    from pipeline.spatial import CovarianceTree
+
+    tree = CovarianceTree(V, F)
+    signed, closest, cface = signed_distances(pts, V, F, N, tree=tree)
+    coverage = coverage_distances(pts, V, maxd)
+    areas = vertex_areas(V, F)
+    # per CT vertex: mean signed distance of the points whose closest point lies on a triangle
+    # touching that vertex (NaN where none does): the cloud's error painted onto the CT
+    acc = np.zeros(len(V))
+    cnt = np.zeros(len(V))
+    for k in range(3):
+        np.add.at(acc, F[cface, k], signed)
+        np.add.at(cnt, F[cface, k], 1.0)
+    ct_signed = np.divide(acc, cnt, out=np.full(len(V), np.nan), where=cnt > 0)
+
+    dm = distance_metrics(signed, cfg.inlier_threshold_mm)
+    crange = signed_color_range(cfg, signed)
+    cm = coverage_metrics(coverage, areas, cfg.coverage_threshold_mm)
+    hist = histogram(signed, -maxd, maxd, cfg.histogram_bin_mm)
+
+    # ---- files
+    colored = []
+    comments = ["units mm", "frame CT", "distance_mm signed distance to the CT mesh (>0 lumen side)"]
+    scalars = dict(cloud_data.scalars)
+    scalars["distance_mm"] = signed
+    aligned_cloud = write_ply(out_dir / "aligned_cloud.ply", pts, normals=cloud_normals, colors=cloud_data.colors,
+                              scalars=scalars, comments=comments)
+    cloud_rgb = R.colormap_rgb(signed, SIGNED_CMAP[0], -crange, crange)
+    colored.append(write_ply(out_dir / "aligned_cloud_distance_colored.ply", pts, normals=cloud_normals,
+                             colors=_rgb8(cloud_rgb), comments=comments + [f"colour {SIGNED_CMAP[0]} over +-{crange} mm"]))
+    aligned_surface = None
+    surf_pts = surf_signed = None
+    sm = None
+    if surf_data is not None:
+        surf_pts = apply_similarity(T, surf_data.vertices)
+        surf_signed, _, _ = signed_distances(surf_pts, V, F, N, tree=tree)
+        sm = distance_metrics(surf_signed, cfg.inlier_threshold_mm)
+        sscalars = dict(surf_data.scalars)
+        sscalars["distance_mm"] = surf_signed
+        aligned_surface = write_ply(out_dir / "aligned_surface.ply", surf_pts, faces=surf_data.faces,
+                                    normals=_rotate_normals(T, surf_data.normals), colors=surf_data.colors,
+                                    scalars=sscalars, comments=comments)
+        colored.append(write_ply(out_dir / "aligned_surface_distance_colored.ply", surf_pts, faces=surf_data.faces,
+                                 colors=_rgb8(R.colormap_rgb(surf_signed, SIGNED_CMAP[0], -crange, crange)),
+                                 comments=comments))
+    from pipeline.report.vtk import write_vtk_polydata
+
+    ct_vtk = write_vtk_polydata(
+        out_dir / "ct_errormap.vtk", V, F, normals=N,
+        point_scalars={"coverage_distance_mm": coverage,
+                       "covered": (coverage <= cfg.coverage_threshold_mm).astype(np.float64),
+                       "signed_error_mm": ct_signed},
+        title=f"endorecon CT error map, mm; coverage capped at {maxd} mm; signed_error_mm NaN where no point",
+    )
+    cov_rgb = R.colormap_rgb(coverage, COVERAGE_CMAP[0], 0.0, maxd)
+    colored.append(write_ply(out_dir / "ct_coverage_colored.ply", V, faces=F, normals=N, colors=_rgb8(cov_rgb),
+                             scalars={"coverage_distance_mm": coverage},
+                             comments=["units mm", "frame CT", f"colour {COVERAGE_CMAP[0]} over 0..{maxd} mm"]))
+    err_rgb = np.where(np.isfinite(ct_signed)[:, None], R.colormap_rgb(np.nan_to_num(ct_signed), SIGNED_CMAP[0],
+                                                                       -crange, crange), 0.75)
+    colored.append(write_ply(out_dir / "ct_error_colored.ply", V, faces=F, normals=N, colors=_rgb8(err_rgb),
+                             comments=["units mm", "frame CT", "grey: no reconstruction point projects here"]))
+    inlier = np.abs(signed) <= cfg.inlier_threshold_mm
+    errors_csv = _write_csv(
+        out_dir / "errors.csv",
+        ["point_index", "x_mm", "y_mm", "z_mm", "signed_distance_mm", "closest_x_mm", "closest_y_mm",
+         "closest_z_mm", "closest_face", "inlier"],
+        [np.arange(len(pts)), pts[:, 0], pts[:, 1], pts[:, 2], signed, closest[:, 0], closest[:, 1],
+         closest[:, 2], cface, inlier],
+        ["%d", "%.5f", "%.5f", "%.5f", "%.5f", "%.5f", "%.5f", "%.5f", "%d", "%d"],
+    )
+    hist_csv = _write_histogram_csv(out_dir / "histogram.csv", "signed_distance_mm", hist)
+
+    path_ct = apply_similarity(T, centres) if len(centres) else centres
+    metrics = {
+        "mode": "ct",
+        "units": "mm",
+        "frame": "CT",
+        "mean_mm": dm["mean_mm"], "median_mm": dm["median_mm"], "rms_mm": dm["rms_mm"], "p95_mm": dm["p95_mm"],
+        "max_mm": dm["max_mm"], "inlier_fraction": dm["inlier_fraction"],
+        "coverage_percent": cm["coverage_percent"], "scale": scale,
+        "measured": {
+            "cloud_to_ct": "each point of the dense cloud, mapped into the CT frame by T_ct_from_cloud, to its closest "
+                           "point on the CT mesh; mm. mean/median/p95/max are of |d|, rms of d.",
+            "coverage": "each CT vertex to its nearest reconstruction point (cloud, CT frame), capped at "
+                        f"{maxd} mm; coverage_percent = area share of the CT mesh within "
+                        f"{cfg.coverage_threshold_mm} mm.",
+            "surface_to_ct": "each vertex of the Poisson surface, mapped by T_ct_from_cloud, to the CT mesh; mm.",
+            "transform": "T_ct_from_cloud from registration.json (similarity, scale included)" if reg is not None
+                         else "none: the cloud was taken as already in CT mm",
+        },
+        "sign_convention": SIGN_CONVENTION,
+        "max_distance_mm": maxd,
+        "signed_color_range_mm": crange,
+        "cloud_to_ct": dm,
+        "coverage": cm,
+        "surface_to_ct": sm,
+        "reconstruction": {**cloud_statistics(cloud_data.vertices, "sfm_units"),
+                           "n_cameras": int(len(centres)),
+                           "camera_path_length_mm": path_length(path_ct) if len(centres) else None},
+        "registration": None if reg is None else {
+            k: reg.get(k) for k in ("scale", "rms_mm", "inlier_fraction", "success", "confidence")
+        } | {"n_iterations": len(reg.get("history") or []),
+             "T_ct_from_cloud": np.asarray(reg["T_ct_from_cloud"]).tolist()},
+        "histogram": {"quantity": "signed_distance_mm", "bin_mm": cfg.histogram_bin_mm, "range_mm": [-maxd, maxd]},
+    }
+    _merge_extra(metrics, extra)
+
+    # ---- PNGs
+    pngs: list[tuple[Path, str]] = []
+    vp, fp, valp = decimate(V, F, cfg.png_max_faces, {"cov": coverage})
+    sub = _subsample(len(pts), cfg.png_max_points, 0)
+    views = R.view_directions(V, cfg.png_views)
+    pngs.append((R.plot_histogram(out_dir / "histogram.png", hist, xlabel="signed distance to CT (mm)",
+                                  threshold=cfg.inlier_threshold_mm, title="cloud to CT"), "signed distance histogram"))
+    for i, view in enumerate(views):
+        pngs.append((R.render_scene(out_dir / f"coverage_view{i}.png", view=view,
+                                    mesh=(vp, fp, R.colormap_rgb(valp["cov"], COVERAGE_CMAP[0], 0, maxd)),
+                                    path_points=path_ct, colorbar=(COVERAGE_CMAP[0], 0, maxd, "coverage distance (mm)"),
+                                    title=f"CT coverage, view {i}", size_px=cfg.png_size_px),
+                     f"CT coverage distance, view {i}"))
+        pngs.append((R.render_scene(out_dir / f"cloud_error_view{i}.png", view=view,
+                                    points=(pts[sub], cloud_rgb[sub]), path_points=path_ct,
+                                    colorbar=(SIGNED_CMAP[0], -crange, crange, "signed distance (mm)"),
+                                    title=f"cloud signed distance, view {i}", size_px=cfg.png_size_px),
+                     f"cloud signed distance to CT, view {i}"))
+    history = (reg or {}).get("history") or []
+    hist_png = R.plot_history(out_dir / "registration_history.png", history) if history else None
+    if hist_png is not None:
+        pngs.append((hist_png, "registration history"))
+
+    # ---- HTML
+    vh, fh_, valh = decimate(V, F, cfg.html_max_faces, {"cov": coverage})
+    subh = _subsample(len(pts), cfg.html_max_points, 0)
+    surf_fig = None
+    if surf_pts is not None:
+        sv, sf, sval = decimate(surf_pts, surf_data.faces, cfg.html_max_faces // 2, {"d": surf_signed})
+        surf_fig = dict(vertices=sv, faces=sf, values=sval["d"], cmin=-crange, cmax=crange, colorscale=SIGNED_CMAP[1],
+                        label="surface (signed distance)")
+    fig3d = H.figure_3d(
+        mesh=dict(vertices=vh, faces=fh_, values=valh["cov"], cmin=0.0, cmax=maxd, colorscale=COVERAGE_CMAP[1],
+                  label="CT coverage (mm)"),
+        cloud=dict(points=pts[subh], values=signed[subh], cmin=-crange, cmax=crange, colorscale=SIGNED_CMAP[1],
+                   label="signed distance (mm)", name=f"cloud ({len(subh)} of {len(pts)} points)"),
+        surface=surf_fig, path=dict(centres=path_ct, names=names) if len(centres) else None,
+    )
+    fighist = H.figure_histogram(hist, xlabel="signed distance to CT (mm)", threshold=cfg.inlier_threshold_mm,
+                                 title="Cloud to CT, signed distance")
+    hist_fig = H.figure_history(history) if history else None
+    page = H.build_html(
+        title="endorecon report: reconstruction vs CT",
+        subtitle=f"{len(pts)} points, {len(V)} CT vertices; CT frame, mm; scale {scale:.4g}; "
+                 f"RMS {dm['rms_mm']:.3g} mm, coverage {cm['coverage_percent']:.1f} %",
+        fig3d=fig3d, fighist=fighist, metrics=metrics,
+        main_keys=["mean_mm", "median_mm", "rms_mm", "p95_mm", "max_mm", "inlier_fraction", "coverage_percent",
+                   "scale", "frame", "units"],
+        history=hist_fig, pngs=pngs,
+        notes=[f"{k}: {v}" for k, v in metrics["measured"].items()] + [SIGN_CONVENTION,
+               f"Colours: cloud red = lumen side, green = on the wall, blue = behind it (+-{crange} mm);"
+               " CT dark = covered, yellow = "
+               f">= {maxd} mm from any point. In the 3-D view the CT is decimated to <= {cfg.html_max_faces} faces "
+               f"and the cloud subsampled to <= {cfg.html_max_points} points."],
+        extra=extra,
+    )
+    report_html = write_text(out_dir / "report.html", page)
+    metrics_json = write_json(out_dir / "metrics.json", metrics)
+    return ReportResult(
+        out_dir=out_dir, report_html=report_html, metrics_json=metrics_json, histogram_csv=hist_csv, mode="ct",
+        aligned_cloud_ply=aligned_cloud, aligned_surface_ply=aligned_surface, ct_vtk=ct_vtk, errors_csv=errors_csv,
+        colored_plys=colored, pngs=[p for p, _ in pngs], rms_mm=dm["rms_mm"], median_mm=dm["median_mm"],
+        p95_mm=dm["p95_mm"], inlier_fraction=dm["inlier_fraction"], coverage_percent=cm["coverage_percent"],
+    )
+
+
+def _cloud_colour_quantity(cloud_data: PlyData, pts: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, str]:
+    for k in ("confidence", "quality", "scalar_confidence"):
+        if k in cloud_data.scalars:
+            return cloud_data.scalars[k], k
+    if len(centres):
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(centres).query(pts)
+        return d, "depth_to_nearest_camera"
+    return np.linalg.norm(pts - pts.mean(axis=0), axis=1), "distance_to_centroid"
+
+
+def _run_reconstruction_only(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, extra):
+    from pipeline.report import html as H
+    from pipeline.report import render as R
+
+    T = reg["T_ct_from_cloud"] if reg is not None else np.eye(4)
+    units = "mm" if reg is not None else "SfM units"
+    pts = apply_similarity(T, cloud_data.vertices)
+    path_pts = apply_similarity(T, centres) if len(centres) else centres
+    surf_pts = apply_similarity(T, surf_data.vertices) if surf_data is not None else None
+    q, qname = _cloud_colour_quantity(cloud_data, pts, path_pts)
+    lo, hi = float(np.percentile(q, 1)), float(np.percentile(q, 99))
+    if not hi > lo:
+        lo, hi = float(q.min()), float(q.min()) + 1.0
+    bin_w = (hi - lo) / 60.0
+    hist = histogram(q, lo, hi, bin_w)
+    hist_csv = _write_histogram_csv(out_dir / "histogram.csv", qname, hist)
+    key_units = "mm" if reg is not None else "sfm_units"
+    metrics = {
+        "mode": "reconstruction_only",
+        "units": units,
+        "frame": "CT (registration given, no CT mesh)" if reg is not None else "SfM (arbitrary scale)",
+        "scale": float(reg["scale"]) if reg is not None else None,
+        "measured": {
+            "reconstruction": "no CT mesh: statistics of the reconstruction alone, no error against a reference",
+            "histogram": f"{qname} of the cloud points ({'from the cloud PLY' if qname in cloud_data.scalars else units})",
+        },
+        "reconstruction": {
+            **cloud_statistics(pts, key_units),
+            "has_colors": cloud_data.colors is not None,
+            "has_normals": cloud_data.normals is not None,
+            "scalar_properties": sorted(cloud_data.scalars),
+            "n_cameras": int(len(centres)),
+            f"camera_path_length_{key_units}": path_length(path_pts),
+            "surface_vertices": int(len(surf_data.vertices)) if surf_data is not None else None,
+            "surface_faces": int(len(surf_data.faces)) if surf_data is not None else None,
+        },
+        "histogram": {"quantity": qname, "range": [lo, hi], "bin": bin_w},
+    }
+    _merge_extra(metrics, extra)
+
+    if cloud_data.colors is not None:
+        rgb = cloud_data.colors.astype(np.float64) / 255.0
+        colour_label = None
+    else:
+        rgb = R.colormap_rgb(q, "viridis", lo, hi)
+        colour_label = ("viridis", lo, hi, qname)
+    pngs: list[tuple[Path, str]] = []
+    pngs.append((R.plot_histogram(out_dir / "histogram.png", hist, xlabel=qname, title="reconstruction"),
+                 f"histogram of {qname}"))
+    sub = _subsample(len(pts), cfg.png_max_points, 0)
+    views = R.view_directions(pts, cfg.png_views)
+    for i, view in enumerate(views):
+        pngs.append((R.render_scene(out_dir / f"cloud_view{i}.png", view=view, points=(pts[sub], rgb[sub]),
+                                    path_points=path_pts, colorbar=colour_label, title=f"cloud, view {i}",
+                                    size_px=cfg.png_size_px), f"cloud, view {i}"))
+        if surf_data is not None:
+            sv, sf, sc = decimate(surf_pts, surf_data.faces, cfg.png_max_faces,
+                                  {"c": surf_data.colors} if surf_data.colors is not None else None)
+            srgb = sc["c"].astype(np.float64) / 255.0 if "c" in sc else np.full((len(sv), 3), 0.78)
+            pngs.append((R.render_scene(out_dir / f"surface_view{i}.png", view=view, mesh=(sv, sf, srgb),
+                                        path_points=path_pts, title=f"surface, view {i}", size_px=cfg.png_size_px),
+                         f"surface, view {i}"))
+    subh = _subsample(len(pts), cfg.html_max_points, 0)
+    surf_fig = None
+    if surf_data is not None:
+        sv, sf, sc = decimate(surf_pts, surf_data.faces, cfg.html_max_faces,
+                              {"c": surf_data.colors} if surf_data.colors is not None else None)
+        surf_fig = dict(vertices=sv, faces=sf, colors=sc.get("c"), label="surface")
+    cloud_fig = dict(points=pts[subh], name=f"cloud ({len(subh)} of {len(pts)} points)")
+    if cloud_data.colors is not None:
+        cloud_fig["colors"] = cloud_data.colors[subh]
+    else:
+        cloud_fig.update(values=q[subh], cmin=lo, cmax=hi, colorscale="Viridis", label=qname)
+    fig3d = H.figure_3d(cloud=cloud_fig, surface=surf_fig,
+                        path=dict(centres=path_pts, names=names) if len(centres) else None, title_units=units)
+    fighist = H.figure_histogram(hist, xlabel=qname, title=f"Reconstruction: {qname}")
+    rec = metrics["reconstruction"]
+    page = H.build_html(
+        title="endorecon report: reconstruction (no CT)",
+        subtitle=f"{len(pts)} points, {len(centres)} cameras; {metrics['frame']}, {units}",
+        fig3d=fig3d, fighist=fighist, metrics=metrics,
+        main_keys=["mode", "frame", "units", "scale"],
+        history=None, pngs=pngs,
+        notes=[f"{k}: {v}" for k, v in metrics["measured"].items()] + [
+            "No CT mesh was given (run with --ct to measure errors); the cloud is shown in its own colours "
+            "(or coloured by the histogram quantity when it has none)."],
+        extra={"reconstruction": rec, **(extra or {})},
+    )
+    report_html = write_text(out_dir / "report.html", page)
+    metrics_json = write_json(out_dir / "metrics.json", metrics)
+    return ReportResult(out_dir=out_dir, report_html=report_html, metrics_json=metrics_json, histogram_csv=hist_csv,
+                        mode="reconstruction_only", pngs=[p for p, _ in pngs])

@@ -1,0 +1,105 @@
+"""A minimal pycolmap SfM run on a phantom folder, and a similarity fit (test oracle helpers)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity (s, R, t) minimising sum |dst - (s R src + t)|^2 (Umeyama 1991). src, dst: (N,3)."""
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    cov = b.T @ a / len(src)
+    U, S, Vt = np.linalg.svd(cov)
+    D = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[2, 2] = -1
+    R = U @ D @ Vt
+    var_s = (a**2).sum() / len(src)
+    s = float(np.trace(np.diag(S) @ D) / var_s)
+    t = mu_d - s * R @ mu_s
+    return s, R, t
+
+
+def run_sfm(phantom_dir: Path, work: Path, erode_px: int = 6, seed: int = 0) -> dict[str, np.ndarray]:
+    """SIFT (masked) + sequential matching + incremental mapping with the phantom's fixed intrinsics.
+
+    Returns {frame name: camera centre in the SfM frame (3,)} of the largest model.
+    """
+    import pycolmap
+
+    from pipeline.camera import load_intrinsics
+
+    phantom_dir, work = Path(phantom_dir), Path(work)
+    intr = load_intrinsics(phantom_dir / "intrinsics.yaml")
+    images = phantom_dir / "frames"
+    names = sorted(p.name for p in images.glob("*.png"))
+    masks = work / "masks"
+    masks.mkdir(parents=True, exist_ok=True)
+    mask = cv2.imread(str(phantom_dir / "mask.png"), cv2.IMREAD_GRAYSCALE)
+    mask = cv2.erode(mask, np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8))
+    for n in names:
+        cv2.imwrite(str(masks / f"{n}.png"), mask)
+    db = work / "database.db"
+    if db.exists():
+        db.unlink()
+    model, params = intr.colmap_params()
+    params = list(params)
+    params[2] += 0.5  # COLMAP puts pixel centres at +0.5, OpenCV (the phantom) at integers
+    params[3] += 0.5
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = model
+    reader.camera_params = ",".join(f"{p:.10g}" for p in params)
+    reader.mask_path = str(masks)
+    ext = pycolmap.FeatureExtractionOptions()
+    ext.num_threads = 2
+    ext.sift.max_num_features = 4096
+    ext.sift.peak_threshold = 0.004
+    pycolmap.extract_features(db, images, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = 8
+    pairing.quadratic_overlap = False
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = 2
+    pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.ba_refine_focal_length = False
+    opts.ba_refine_principal_point = False
+    opts.ba_refine_extra_params = False
+    opts.num_threads = 2
+    opts.random_seed = seed
+    opts.multiple_models = False
+    out = work / "sparse"
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    recs = pycolmap.incremental_mapping(db, images, out, options=opts)
+    if not recs:
+        return {}
+    rec = max(recs.values(), key=lambda r: r.num_reg_images())
+    centres = {}
+    for img in rec.images.values():
+        if img.has_pose:
+            centres[img.name] = np.asarray(img.projection_center(), np.float64)
+    return centres
+
+
+def sfm_accuracy(phantom_dir: Path, work: Path) -> tuple[float, float, int]:
+    """(registered fraction, RMS of the camera centres after a similarity fit in mm, n registered)."""
+    from pipeline.phantom import load_ground_truth
+
+    gt = load_ground_truth(phantom_dir)
+    centres = run_sfm(phantom_dir, work)
+    names = [n for n in gt.names if n in centres]
+    if len(names) < 3:
+        return len(names) / len(gt.names), float("inf"), len(names)
+    src = np.array([centres[n] for n in names])
+    dst = np.array([gt.T_ct_from_camera[gt.names.index(n), :3, 3] for n in names])
+    s, R, t = umeyama(src, dst)
+    res = dst - (s * src @ R.T + t)
+    rms = float(np.sqrt((res**2).sum(1).mean()))
+    return len(names) / len(gt.names), rms, len(names)
