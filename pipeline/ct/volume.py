@@ -167,24 +167,26 @@ def airway_component(air: np.ndarray, seed_index: tuple[int, int, int] | None, m
     sizes[0] = 0
     outside = _outside_labels(labels, n)
     cand = [lab for lab in np.argsort(sizes)[::-1] if sizes[lab] >= min_voxels and lab not in outside]
-    if cand:
-        return labels == cand[0], "largest inner air region"
-    # the airway may be connected to the outside through the nostrils or mouth: inner air per
-    # axial slice (air not connected to that slice's border), then the largest 3-D component
+    best3d = labels == cand[0] if cand else None
+    # the airway is often connected to the outside through the nostrils or mouth: inner air
+    # per axial slice (air not connected to that slice's border), then 3-D components
     inner = np.zeros_like(air)
     for z in range(air.shape[0]):
         lab2, _ = ndimage.label(air[z])
         border = np.unique(np.concatenate([lab2[0], lab2[-1], lab2[:, 0], lab2[:, -1]]))
         inner[z] = air[z] & ~np.isin(lab2, border)
     lab3, n3 = ndimage.label(inner)
-    if n3 == 0:
+    best2d = None
+    if n3:
+        s3 = np.bincount(lab3.ravel())
+        s3[0] = 0
+        if s3.max() >= min_voxels:
+            best2d = lab3 == int(s3.argmax())
+    if best3d is None and best2d is None:
         raise InputError("no air region inside the body found below the threshold; pass --seed-point x,y,z inside the airway or a different --threshold")
-    s3 = np.bincount(lab3.ravel())
-    s3[0] = 0
-    best = int(s3.argmax())
-    if s3[best] < min_voxels:
-        raise InputError(f"the largest air region inside the body has only {s3[best]} voxels; pass --seed-point or a different --threshold")
-    return lab3 == best, "largest inner air region (per-slice)"
+    if best2d is not None and (best3d is None or best2d.sum() > best3d.sum()):
+        return best2d, "largest inner air region (per axial slice)"
+    return best3d, "largest inner air region"
 
 
 def extract_airway(img, *, threshold_hu: float, hu_offset: str = "auto", seed_point_mm=None,
@@ -216,17 +218,18 @@ def extract_airway(img, *, threshold_hu: float, hu_offset: str = "auto", seed_po
             raise InputError(f"seed point {seed_point_mm} mm lies outside the CT volume")
         seed_index = (ijk[2], ijk[1], ijk[0])
     mask, how = airway_component(air, seed_index, min_air_voxels)
-    # the intensity near the chosen component only; tissue value elsewhere
-    near = ndimage.binary_dilation(mask, iterations=2)
-    tissue = max(float(np.percentile(vol, 99)), thr + 1.0)
-    field = np.where(near, vol, tissue).astype(np.float32)
-    field[~near & ~mask] = tissue
+    # the chosen component keeps its intensities; everything else is raised to at least just
+    # above the threshold, so that only this component's wall is extracted (sub-voxel where it
+    # borders tissue, a cut where it touches other air, e.g. at the nostrils)
+    step = max(1e-3 * float(np.ptp(vol)), 1e-3)
+    field = np.where(mask, vol, np.maximum(vol, thr + step)).astype(np.float32)
+    field = np.pad(field, 1, mode="constant", constant_values=thr + step)
     try:
         verts_zyx, faces, _, _ = marching_cubes(field, level=thr, spacing=(1.0, 1.0, 1.0), allow_degenerate=False)
     except (ValueError, RuntimeError) as exc:
         raise InputError(f"no iso-surface at {thr:g} around the airway component ({exc})") from exc
     # continuous index (x, y, z) -> physical point
-    idx_xyz = verts_zyx[:, ::-1].astype(np.float64)
+    idx_xyz = verts_zyx[:, ::-1].astype(np.float64) - 1.0  # undo the padding
     D = np.array(img.GetDirection()).reshape(3, 3)
     sp = np.array(img.GetSpacing())
     org = np.array(img.GetOrigin())

@@ -13,14 +13,17 @@ class DenseConfig:
     """'auto' (COLMAP PatchMatch where pycolmap has CUDA, else torch plane sweep), 'colmap' or 'torch'."""
 
     preset: str = "quality"
-    """'quality' or 'fast' (half resolution, fewer hypotheses); explicit values below win
-    only when ``preset`` is 'custom'."""
+    """'quality' uses the values below as they are; 'fast' overrides them with half the
+    resolution, half the hypotheses and a 3x3 NCC window (about 4x faster)."""
 
     max_image_size_px: int = 320
     """Longer side of the images the plane sweep works on (pixels)."""
 
     num_hypotheses: int = 64
-    """Inverse-depth planes of the coarse sweep."""
+    """Inverse-depth planes of the coarse sweep (at ``coarse_scale`` resolution)."""
+
+    coarse_scale: float = 0.5
+    """Resolution of the coarse plane sweep relative to the working size (1 = single level)."""
 
     num_refine_hypotheses: int = 8
     """Per-pixel inverse-depth hypotheses of the refinement sweep (0 = no refinement)."""
@@ -30,6 +33,13 @@ class DenseConfig:
 
     num_sources: int = 4
     """Source views per reference view (chosen by co-visibility and baseline)."""
+
+    num_wide_sources: int = 2
+    """Of the source views, this many are the widest-baseline views that still share a quarter
+    of the best pair's sparse points (far surface down the tube needs long baselines)."""
+
+    num_consistency_views: int = 4
+    """Neighbouring depth maps checked for geometric consistency (chosen like the sources)."""
 
     num_best_sources: int = 2
     """Costs averaged per pixel over this many best source views (occlusion robustness)."""

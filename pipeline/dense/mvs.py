@@ -67,9 +67,10 @@ class DepthMap:
 class SweepLevel:
     """The views of a :class:`SparseModel` at one resolution, ready for plane-sweep warps.
 
-    Source images are stored with a one-pixel NaN border and NaN outside their mask: a warp
-    that leaves the image or the mask samples NaN, which the box filters spread over the window
-    and the aggregation ignores (``fmax``), so no separate validity volume is needed.
+    Source images are stored as two channels, grey x valid and valid, with a one-pixel zero
+    border: a warp whose bilinear footprint touches a pixel outside the image or the mask reads
+    a validity below 1 and gets NCC -1. (NaN markers would be cheaper but OpenCV's running-sum
+    box filter carries a NaN along the whole row.)
     """
 
     def __init__(self, model: SparseModel, device: torch.device, scale: float = 1.0, window: int = 5):
@@ -93,9 +94,10 @@ class SweepLevel:
             valid = m > 0.999
             self.gray.append(torch.from_numpy(np.ascontiguousarray(g)).to(device))
             self.mask.append(torch.from_numpy(valid).to(device))
-            pad = np.full((self.h + 2, self.w + 2), np.nan, np.float32)
-            pad[1:-1, 1:-1] = np.where(valid, g, np.nan)
-            self.padded.append(torch.from_numpy(pad).to(device)[None, None])
+            pad = np.zeros((2, self.h + 2, self.w + 2), np.float32)
+            pad[0, 1:-1, 1:-1] = np.where(valid, g, 0)
+            pad[1, 1:-1, 1:-1] = valid
+            self.padded.append(torch.from_numpy(pad).to(device)[None])
         self.pix = pixel_grid(self.h, self.w, device)
         self._stats: dict = {}
 
@@ -114,7 +116,7 @@ class SweepLevel:
         Args:
             invd: (D, 1, 1) planes or (D, H, W) per-pixel inverse depths.
 
-        NaN where the window touches pixels outside the source image or mask.
+        -1 where the warp leaves the source image or mask, or lands behind the source camera.
         """
         ref, src = self.model.views[r], self.model.views[s]
         R, t = relative_pose(ref, src)
@@ -128,40 +130,40 @@ class SweepLevel:
         inv = invd.reshape(D, -1, 1)  # (D, HW or 1, 1)
         z = (a[2][None, :, None] + inv * b[2]).clamp_(min=1e-6)  # behind the camera -> far outside
         grid = (a[:2].T.contiguous()[None] + inv * b[:2]).div_(z).contiguous()  # (D, HW, 2)
-        S = F.grid_sample(self.padded[s], grid.view(1, D * h, w, 2), mode="bilinear", padding_mode="border", align_corners=False)
-        S = S.view(D, h, w)
+        S = F.grid_sample(self.padded[s], grid.view(1, D * h, w, 2), mode="bilinear", padding_mode="zeros", align_corners=False)
+        invalid = (S[0, 1] < 0.999).view(D, h, w)
+        S = S[0, 0].view(D, h, w)
         I, muI, varI = self.ref_stats(r)
         k = self.window
         muS = box(S, k)
         varS = box(S * S, k).sub_(muS * muS).clamp_(min=0)
         cov = box(S.mul_(I), k).sub_(muS.mul_(muI))
-        return cov.div_(varS.mul_(varI).add_(1e-3).sqrt_())
+        return cov.div_(varS.mul_(varI).add_(1e-3).sqrt_()).masked_fill_(invalid, -1.0)
 
     def aggregate(self, r: int, sources: list[int], invd: torch.Tensor, num_best: int) -> torch.Tensor:
         """Mean NCC over the ``num_best`` best sources per pixel and hypothesis, (D, H, W).
 
-        Invalid (NaN) sources count as NCC -1.
         """
         k = max(1, min(num_best, len(sources)))
         if k == 1:
             acc = None
             for s in sources:
                 v = self.ncc_volume(r, s, invd)
-                acc = v if acc is None else torch.fmax(acc, v, out=acc)
-            return acc.nan_to_num_(-1.0)
+                acc = v if acc is None else torch.maximum(acc, v, out=acc)
+            return acc
         if k == 2:  # running best two, elementwise (topk over a stacked volume is slow on CPU)
             b1 = b2 = None
             for s in sources:
                 v = self.ncc_volume(r, s, invd)
                 if b1 is None:
                     b1 = v
-                    b2 = torch.full_like(v, float("nan"))
+                    b2 = torch.full_like(v, -1.0)
                     continue
-                lo = torch.fmin(b1, v)
-                torch.fmax(b1, v, out=b1)
-                torch.fmax(b2, lo, out=b2)
-            return b1.nan_to_num_(-1.0).add_(b2.nan_to_num_(-1.0)).mul_(0.5)
-        vols = torch.stack([self.ncc_volume(r, s, invd) for s in sources]).nan_to_num_(-1.0)
+                lo = torch.minimum(b1, v)
+                torch.maximum(b1, v, out=b1)
+                torch.maximum(b2, lo, out=b2)
+            return b1.add_(b2).mul_(0.5)
+        vols = torch.stack([self.ncc_volume(r, s, invd) for s in sources])
         return torch.topk(vols, k, dim=0).values.mean(0)
 
 

@@ -72,10 +72,13 @@ def torch_depth_and_fuse(cfg: DenseConfig, frames_dir: Path, sfm_dir: Path, timi
     device = _torch_device(cfg.device)
     t0 = time.perf_counter()
     model = load_model(sfm_dir / "model", frames_dir, cfg.max_image_size_px)
-    sources = select_sources(model, cfg.num_sources, cfg.min_tri_angle_deg)
-    neighbours = select_sources(model, max(cfg.num_sources, 6), cfg.min_tri_angle_deg * 0.5)
+    sources = select_sources(model, cfg.num_sources, cfg.min_tri_angle_deg, cfg.num_wide_sources)
+    if cfg.num_consistency_views == cfg.num_sources:
+        neighbours = sources
+    else:
+        neighbours = select_sources(model, cfg.num_consistency_views, cfg.min_tri_angle_deg * 0.5, cfg.num_wide_sources)
     timings["load_s"] = time.perf_counter() - t0
-    sweep = PlaneSweep(model, device, window=cfg.ncc_window_px, num_best=cfg.num_best_sources)
+    sweep = PlaneSweep(model, device, window=cfg.ncc_window_px, num_best=cfg.num_best_sources, coarse_scale=cfg.coarse_scale)
     depths = []
     per_view = []
     t0 = time.perf_counter()
@@ -217,15 +220,13 @@ def clean_cloud(fused, model, cfg: DenseConfig, stats: dict):
     if not pcd.has_normals() or len(pcd.normals) != len(pcd.points):
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
     nrm = np.asarray(pcd.normals)
-    nn = np.linalg.norm(nrm, axis=1)
-    bad = nn < 0.5
-    if bad.any():
-        # points whose depth-map normal was undefined: estimate from neighbours
-        tmp = o3d.geometry.PointCloud(pcd)
-        tmp.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
-        nrm = nrm.copy()
-        nrm[bad] = np.asarray(tmp.normals)[bad]
-    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True).clip(1e-12)
+    good = np.linalg.norm(nrm, axis=1) > 0.5
+    if not good.all():
+        # points whose every depth-map normal was undefined (depth edges): drop them
+        stats["dropped_without_normal"] = int((~good).sum())
+        pcd = pcd.select_by_index(np.nonzero(good)[0])
+        nrm = np.asarray(pcd.normals)
+    nrm = nrm / np.linalg.norm(nrm, axis=1, keepdims=True).clip(1e-12)
     # orient towards the nearest camera centre
     centers = np.array([v.center for v in model.views])
     pts = np.asarray(pcd.points)
@@ -242,7 +243,12 @@ def poisson_surface(pcd, depth: int, trim_quantile: float):
     """Screened Poisson mesh trimmed by density and to the cloud's bounding box."""
     from pipeline._o3d import o3d
 
-    mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth, scale=1.1, linear_fit=False)
+    # the octree cell is far coarser than the cloud's voxel: thin the input to a few points per
+    # cell first (Poisson time grows with the point count, not with the depth alone)
+    extent = float(np.max(pcd.get_axis_aligned_bounding_box().get_extent()))
+    cell = extent / (2**depth)
+    thin = pcd.voxel_down_sample(cell / 3) if cell > 0 else pcd
+    mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(thin, depth=depth, scale=1.1, linear_fit=False)
     dens = np.asarray(dens)
     if trim_quantile > 0 and len(dens):
         mesh.remove_vertices_by_mask(dens < np.quantile(dens, trim_quantile))

@@ -114,19 +114,22 @@ def load_model(model_dir: Path, frames_dir: Path, max_size_px: int) -> SparseMod
     return SparseModel(views=views, points=points, point_index=point_index, colmap_size=size)
 
 
-def select_sources(model: SparseModel, num_sources: int, min_angle_deg: float) -> list[list[int]]:
+def select_sources(model: SparseModel, num_sources: int, min_angle_deg: float, num_wide: int = 0) -> list[list[int]]:
     """Source views per view: most shared sparse points, weighted towards a useful baseline.
 
     Score of a pair = shared points x min(1, (median triangulation angle / 5 deg)^2); pairs with a
-    median angle below ``min_angle_deg`` are skipped. Views sharing no points fall back to the
-    nearest camera centres.
+    median angle below ``min_angle_deg`` are skipped. ``num_wide`` of the ``num_sources`` are
+    instead the views of widest median angle among those sharing at least a quarter of the best
+    pair's points: far surface (down a tube) needs the long baselines, near surface the short
+    ones, and the per-pixel best-k aggregation takes whichever sees a pixel best. Views sharing no
+    points fall back to the nearest camera centres.
     """
     views = model.views
     sets = [set(v.point_ids.tolist()) for v in views]
     centers = np.array([v.center for v in views])
     out = []
-    for r, vr in enumerate(views):
-        scores = []
+    for r in range(len(views)):
+        cands = []
         for s in range(len(views)):
             if s == r:
                 continue
@@ -137,12 +140,18 @@ def select_sources(model: SparseModel, num_sources: int, min_angle_deg: float) -
             a = P - centers[r]
             b = P - centers[s]
             cosang = np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1) + 1e-12)
-            ang = np.degrees(np.median(np.arccos(np.clip(cosang, -1, 1))))
+            ang = float(np.degrees(np.median(np.arccos(np.clip(cosang, -1, 1)))))
             if ang < min_angle_deg:
                 continue
-            scores.append((len(shared) * min(1.0, (ang / 5.0) ** 2), s))
-        scores.sort(reverse=True)
-        chosen = [s for _, s in scores[:num_sources]]
+            cands.append((len(shared) * min(1.0, (ang / 5.0) ** 2), s, len(shared), ang))
+        cands.sort(reverse=True)
+        n_wide = min(num_wide, max(0, num_sources - 1))
+        chosen = [c[1] for c in cands[: num_sources - n_wide]]
+        if n_wide and cands:
+            most = max(c[2] for c in cands)
+            wide = sorted((c for c in cands if c[1] not in chosen and c[2] >= 0.25 * most), key=lambda c: -c[3])
+            chosen += [c[1] for c in wide[:n_wide]]
+            chosen += [c[1] for c in cands if c[1] not in chosen][: num_sources - len(chosen)]
         if len(chosen) < min(num_sources, len(views) - 1):
             dist = np.linalg.norm(centers - centers[r], axis=1)
             for s in np.argsort(dist):

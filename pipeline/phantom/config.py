@@ -96,7 +96,7 @@ class EndoscopeConfig:
     auto_exposure: bool = True
     """Scale each frame so that its bright percentile reaches ``exposure_target`` (as endoscopes do)."""
     exposure_target: float = 0.85
-    """Target value (0..1) of the 98th percentile of the shaded image under auto exposure."""
+    """Target value (0..1) of the 98th percentile of the brightest channel under auto exposure (linear)."""
     ambient: float = 0.02
     """Ambient light level (0..1)."""
     specular: float = 0.25

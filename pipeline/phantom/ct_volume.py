@@ -59,6 +59,42 @@ class CtVolume:
         return path
 
 
+class _LumenSdf:
+    """Signed distance to a closed mesh, positive inside (the lumen); sign by ray parity (3 rays)."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        from pipeline._o3d import o3d
+
+        self.offset = vertices.mean(0)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor((vertices - self.offset).astype(np.float32)),
+                                 o3d.core.Tensor(faces.astype(np.uint32)))
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        from pipeline._o3d import o3d
+
+        q = o3d.core.Tensor((points - self.offset).astype(np.float32))
+        return -self.scene.compute_signed_distance(q, nsamples=3).numpy().astype(np.float64)
+
+
+def _remove_islands(sd: np.ndarray, max_voxels: int) -> None:
+    """Flip the sign of small isolated lumen or tissue regions (ray-parity errors), in place."""
+    from scipy import ndimage
+
+    for mask in (sd > 0, sd <= 0):
+        lab, n = ndimage.label(mask)
+        if n <= 1:
+            continue
+        size = np.bincount(lab.ravel())
+        size[0] = 0
+        small = (size < max_voxels) & (size < size.max())
+        small[0] = False
+        if small.any():
+            flip = small[lab]
+            sd[flip] = -sd[flip]
+            log.debug("CT: flipped %d voxels in %d small islands", int(flip.sum()), int(small.sum()))
+
+
 def hu_from_signed_distance(sd_mm: np.ndarray, cfg: CtVolumeConfig) -> np.ndarray:
     """HU of the lumen/wall/tissue/outside-air profile as a function of the signed distance (lumen > 0)."""
     slope = (cfg.tissue_hu - ISO_HU) / cfg.transition_mm
@@ -79,12 +115,14 @@ def make_ct(airway: Airway, cfg: CtVolumeConfig, seed: int) -> CtVolume:
     # that the airway is an air region enclosed by the body, as in a real CT
     cv, cf, _ = cap_open_ends(airway.vertices_mm, airway.faces)
     closest = _Closest(cv, cf)
+    sdf = _LumenSdf(cv, cf)
     # coarse exact signed distance, then exact values in a narrow band around the wall and the skin
     hc = 4 * h
     cshape = np.ceil((shape - 1) * h / hc).astype(int) + 2
     cax = [lo[k] + hc * np.arange(cshape[k]) for k in range(3)]
     cg = np.stack(np.meshgrid(*cax, indexing="ij"), -1).reshape(-1, 3)
-    cp, fid, sd_c = closest.query(cg)
+    _, fid, _ = closest.query(cg)
+    sd_c = sdf(cg)
     outward = -closest.face_normals[fid]
     posterior_c = outward[:, 1]  # bone plate on the +y side of the airway
     sd_c = sd_c.reshape(cshape)
@@ -106,8 +144,9 @@ def make_ct(airway: Airway, cfg: CtVolumeConfig, seed: int) -> CtVolume:
         if near.any():
             pts = np.stack([lo[0] + h * ix.ravel()[near], lo[1] + h * iy.ravel()[near],
                             np.full(int(near.sum()), lo[2] + h * kz)], 1)
-            s[near] = closest.query(pts)[2]
+            s[near] = sdf(pts)
         sd[kz] = s.reshape(ix.shape)
+    _remove_islands(sd, max_voxels=int(125.0 / h**3))
     hu = hu_from_signed_distance(sd, cfg)
     # bone: a posterior plate inside the tissue, away from air on both sides
     u = -sd

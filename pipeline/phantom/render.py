@@ -264,7 +264,7 @@ class Renderer:
         img *= self.vignette[:, None]
         gain = 1.0
         if cfg.auto_exposure and hit.any():
-            lum = img[hit].mean(1)
+            lum = img[hit].max(1)  # the brightest channel (red) should not clip over large areas
             g = cfg.exposure_target / max(np.percentile(lum, 98), 1e-6)
             self._exposure = g if self._exposure is None else math.exp(0.6 * math.log(self._exposure) + 0.4 * math.log(g))
             gain = self._exposure

@@ -13,9 +13,11 @@ HELP = "error maps of a cloud against a CT mesh, statistics, plots and report.ht
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("cloud", type=Path, metavar="CLOUD", help="dense cloud PLY (SfM units, or CT mm without --registration)")
+    p.add_argument("cloud", type=Path, metavar="CLOUD",
+                   help="dense cloud PLY (SfM units, or CT mm without --registration)")
     p.add_argument("--ct", type=Path, default=None, metavar="CT_MESH",
-                   help="CT mesh PLY in mm, vertex normals into the lumen (without it: a report of the reconstruction alone)")
+                   help="CT mesh PLY in mm, vertex normals into the lumen "
+                        "(without it: a report of the reconstruction alone)")
     p.add_argument("--registration", type=Path, default=None, help="registration.json with T_ct_from_cloud")
     p.add_argument("--surface", type=Path, default=None, metavar="S", help="surface mesh PLY (SfM units)")
     p.add_argument("--cameras", type=Path, default=None, metavar="C", help="cameras.json (SfM units)")

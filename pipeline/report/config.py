@@ -19,7 +19,7 @@ class ReportConfig:
     """A CT vertex with a reconstruction point within this distance (mm) counts as covered."""
 
     signed_color_range_mm: float = 0.0
-    """Signed distances are coloured over [-r, r] (mm); 0 = auto: p95 of |d| rounded up to 0.5 mm, <= max_distance_mm."""
+    """Signed distances are coloured over [-r, r] (mm); 0 = auto: p95 of |d| up to 0.5 mm, <= max_distance_mm."""
 
     histogram_bin_mm: float = 0.1
     """Width (mm) of the signed-distance histogram bins over [-max_distance_mm, max_distance_mm]."""

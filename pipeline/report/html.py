@@ -24,7 +24,9 @@ HIST_BOX = (730, HEADER_PX, 1190, HEADER_PX + 300)
 
 _CSS = f"""
 body {{ margin: 0; font-family: Helvetica, Arial, sans-serif; font-size: 13px; color: #222; background: #fff; }}
-header {{ height: {HEADER_PX}px; box-sizing: border-box; padding: 8px 12px; background: #2d3e50; color: #fff; overflow: hidden; }}
+header {{ height: {HEADER_PX}px; box-sizing: border-box; padding: 8px 12px; background: #2d3e50; color: #fff;
+          overflow: hidden; }}
+header.alert {{ background: #b00020; }}
 header h1 {{ font-size: 18px; margin: 0; }} header p {{ margin: 2px 0 0; font-size: 12px; opacity: .85; }}
 #top {{ display: flex; width: 1200px; }}
 #view3d {{ width: 720px; height: 620px; flex: none; }}
@@ -76,7 +78,7 @@ def metrics_table(metrics: dict, skip: tuple[str, ...] = ()) -> str:
 
 def _png_tag(path: Path, caption: str) -> str:
     data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
-    return (f'<figure style="display:inline-block;margin:0"><img src="data:image/png;base64,{data}" '
+    return (f'<figure style="display:inline-block;margin:0;vertical-align:top"><img src="data:image/png;base64,{data}" '
             f'alt="{html.escape(caption)}"><figcaption class="note">{html.escape(caption)}</figcaption></figure>')
 
 
@@ -91,7 +93,9 @@ def figure_3d(*, mesh=None, cloud=None, surface=None, path=None, title_units: st
     """Plotly 3-D figure.
 
     Args:
-        mesh: dict(vertices, faces, values, cmin, cmax, colorscale, label) for the CT mesh.
+        mesh: dict(vertices, faces, values, cmin, cmax, colorscale, label) for the CT mesh, optionally
+            ``alt_colors`` (N,3) uint8 and ``alt_label``: a second colouring (e.g. the signed error)
+            that buttons switch to.
         cloud: dict(points, values|None, colors|None, cmin, cmax, colorscale, label).
         surface: dict(vertices, faces, values|None, colors|None, ...) shown as a toggleable trace.
         path: dict(centres (K,3), names list[str]).
@@ -99,7 +103,7 @@ def figure_3d(*, mesh=None, cloud=None, surface=None, path=None, title_units: st
     import plotly.graph_objects as go
 
     traces = []
-    mesh_idx = None
+    mesh_idx = alt_idx = None
     if mesh is not None:
         v, f = np.asarray(mesh["vertices"], np.float32), np.asarray(mesh["faces"], np.int32)
         mesh_idx = len(traces)
@@ -110,6 +114,14 @@ def figure_3d(*, mesh=None, cloud=None, surface=None, path=None, title_units: st
             colorbar=dict(title=dict(text=mesh["label"], side="right"), x=1.0, len=0.45, y=0.25, thickness=14),
             flatshading=False, lighting=dict(ambient=0.6, diffuse=0.6, specular=0.1), hoverinfo="skip",
         ))
+        if mesh.get("alt_colors") is not None:
+            alt_idx = len(traces)
+            traces.append(go.Mesh3d(
+                x=v[:, 0], y=v[:, 1], z=v[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2],
+                vertexcolor=[f"rgb({r},{g},{b})" for r, g, b in np.asarray(mesh["alt_colors"], int)],
+                opacity=0.55, name=mesh.get("alt_label", "CT (alternative colour)"), showlegend=True, visible=False,
+                lighting=dict(ambient=0.6, diffuse=0.6, specular=0.1), hoverinfo="skip",
+            ))
     if surface is not None:
         v, f = np.asarray(surface["vertices"], np.float32), np.asarray(surface["faces"], np.int32)
         kw = {}
@@ -144,11 +156,18 @@ def figure_3d(*, mesh=None, cloud=None, surface=None, path=None, title_units: st
     fig = go.Figure(traces)
     menus = []
     if mesh_idx is not None:
+        both = [mesh_idx] if alt_idx is None else [mesh_idx, alt_idx]
         menus.append(dict(type="buttons", direction="right", x=0.0, y=1.0, xanchor="left", yanchor="top",
                           pad=dict(l=4, t=4), buttons=[
-                              dict(label=lab, method="restyle", args=[{"opacity": op, "visible": vis}, [mesh_idx]])
-                              for lab, op, vis in (("CT translucent", 0.55, True), ("CT opaque", 1.0, True),
-                                                   ("CT hidden", 0.55, False))]))
+                              dict(label=lab, method="restyle", args=[{"opacity": op}, both])
+                              for lab, op in (("CT translucent", 0.55), ("CT opaque", 1.0), ("CT faint", 0.15))]))
+        if alt_idx is not None:
+            menus.append(dict(type="buttons", direction="right", x=0.0, y=0.93, xanchor="left", yanchor="top",
+                              pad=dict(l=4, t=4), buttons=[
+                                  dict(label="CT: coverage", method="restyle",
+                                       args=[{"visible": [True, False]}, [mesh_idx, alt_idx]]),
+                                  dict(label="CT: signed error", method="restyle",
+                                       args=[{"visible": [False, True]}, [mesh_idx, alt_idx]])]))
     fig.update_layout(
         margin=dict(l=0, r=0, t=30, b=0), paper_bgcolor="white", updatemenus=menus,
         legend=dict(x=0.0, y=0.0, xanchor="left", yanchor="bottom", bgcolor="rgba(255,255,255,0.7)"),
@@ -213,6 +232,7 @@ def build_html(
     pngs: list[tuple[Path, str]] = (),
     notes: list[str] = (),
     extra: dict | None = None,
+    alert: bool = False,
 ) -> str:
     """The whole page as a string (plotly.js inlined in the head)."""
     from plotly.offline import get_plotlyjs
@@ -222,7 +242,8 @@ def build_html(
         "<!DOCTYPE html><html><head><meta charset='utf-8'>",
         f"<title>{html.escape(title)}</title><style>{_CSS}</style>",
         f"<script type='text/javascript'>{get_plotlyjs()}</script></head><body>",
-        f"<header><h1>{html.escape(title)}</h1><p>{html.escape(subtitle)}</p></header>",
+        f"<header{' class=alert' if alert else ''}><h1>{html.escape(title)}</h1>"
+        f"<p>{html.escape(subtitle)}</p></header>",
         "<div id='top'>", _div(fig3d, "view3d", 720, 620),
         "<div id='side'>", _div(fighist, "hist", 460, 300),
         "<h3>Summary</h3>", metrics_table(main), "</div></div>",

@@ -121,7 +121,7 @@ def _read_ascii_element(fh, el: dict, path: Path) -> dict[str, np.ndarray]:
             raise InputError(f"{path}: PLY element '{el['name']}' is truncated")
         words = line.split()
         i = 0
-        for name, kind, t, _ in props:
+        for name, kind, _t, _ in props:
             if kind == "scalar":
                 out[name].append(float(words[i]))
                 i += 1

@@ -176,11 +176,11 @@ def plot_history(path: str | os.PathLike, history: list[dict]) -> Path | None:
     plt = _plt()
     fig, axes = plt.subplots(len(series), 1, figsize=(7, 1.5 * len(series) + 0.6), dpi=100, sharex=True,
                              squeeze=False)
-    for ax, (k, y) in zip(axes[:, 0], series.items()):
+    for ax, (k, y) in zip(axes[:, 0], series.items(), strict=True):
         ax.plot(step, y, "-o", ms=2, color="#3b75af")
         ax.set_ylabel(k, fontsize=7)
         ax.grid(alpha=0.3)
-        for i, name in stages:
+        for i, _name in stages:
             ax.axvline(i - 0.5, color="#888", lw=0.8, ls=":")
     for i, name in stages:
         axes[0, 0].annotate(name, (i, 1.0), xycoords=("data", "axes fraction"), fontsize=7, va="bottom")

@@ -130,7 +130,8 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, max_faces: int, values: di
 
     from pipeline._o3d import o3d
 
-    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(faces.astype(np.int32)))
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices),
+                                  o3d.utility.Vector3iVector(faces.astype(np.int32)))
     m = m.simplify_quadric_decimation(target_number_of_triangles=int(max_faces))
     m.remove_unreferenced_vertices()
     v2 = np.asarray(m.vertices)
@@ -160,7 +161,7 @@ def _write_csv(path: Path, header: list[str], columns: list[np.ndarray], fmts: l
 
 def _write_histogram_csv(path: Path, quantity: str, hist) -> Path:
     lines = ["quantity,bin_lo,bin_hi,count,fraction"]
-    for lo, hi, c, f in zip(hist.lo, hist.hi, hist.counts, hist.fractions):
+    for lo, hi, c, f in zip(hist.lo, hist.hi, hist.counts, hist.fractions, strict=True):
         lines.append(f"{quantity},{lo:.6g},{hi:.6g},{int(c)},{f:.6g}")
     return write_text(path, "\n".join(lines) + "\n")
 
@@ -258,6 +259,10 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
     else:
         N = ct.normals
     maxd = float(cfg.max_distance_mm)
+    extent = float(np.max(V.max(axis=0) - V.min(axis=0)))
+    if not 5.0 <= extent <= 2000.0:
+        log.warning("%s spans %.3g units: is it really in mm? (a CT mesh in cm or m gives meaningless errors)",
+                    ct_path, extent)
 
     pts = apply_similarity(T, cloud_data.vertices)
     cloud_normals = _rotate_normals(T, cloud_data.normals)
@@ -290,7 +295,8 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
                               scalars=scalars, comments=comments)
     cloud_rgb = R.colormap_rgb(signed, SIGNED_CMAP[0], -crange, crange)
     colored.append(write_ply(out_dir / "aligned_cloud_distance_colored.ply", pts, normals=cloud_normals,
-                             colors=_rgb8(cloud_rgb), comments=comments + [f"colour {SIGNED_CMAP[0]} over +-{crange} mm"]))
+                             colors=_rgb8(cloud_rgb),
+                             comments=comments + [f"colour {SIGNED_CMAP[0]} over +-{crange} mm"]))
     aligned_surface = None
     surf_pts = surf_signed = None
     sm = None
@@ -362,9 +368,12 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
                            "n_cameras": int(len(centres)),
                            "camera_path_length_mm": path_length(path_ct) if len(centres) else None},
         "registration": None if reg is None else {
-            k: reg.get(k) for k in ("scale", "rms_mm", "inlier_fraction", "success", "confidence")
+            k: reg.get(k) for k in ("scale", "rms_mm", "inlier_fraction", "inlier_threshold_mm", "success",
+                                    "confidence", "converged", "reason", "failure_reason", "relative_rms")
+            if k in reg
         } | {"n_iterations": len(reg.get("history") or []),
              "T_ct_from_cloud": np.asarray(reg["T_ct_from_cloud"]).tolist()},
+        "registration_success": None if reg is None else reg.get("success"),
         "histogram": {"quantity": "signed_distance_mm", "bin_mm": cfg.histogram_bin_mm, "range_mm": [-maxd, maxd]},
     }
     _merge_extra(metrics, extra)
@@ -393,7 +402,7 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
         pngs.append((hist_png, "registration history"))
 
     # ---- HTML
-    vh, fh_, valh = decimate(V, F, cfg.html_max_faces, {"cov": coverage})
+    vh, fh_, valh = decimate(V, F, cfg.html_max_faces, {"cov": coverage, "err_rgb": _rgb8(err_rgb)})
     subh = _subsample(len(pts), cfg.html_max_points, 0)
     surf_fig = None
     if surf_pts is not None:
@@ -402,7 +411,8 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
                         label="surface (signed distance)")
     fig3d = H.figure_3d(
         mesh=dict(vertices=vh, faces=fh_, values=valh["cov"], cmin=0.0, cmax=maxd, colorscale=COVERAGE_CMAP[1],
-                  label="CT coverage (mm)"),
+                  label="CT coverage (mm)", alt_colors=valh["err_rgb"],
+                  alt_label="CT signed error (cloud colour scale; grey: no point)"),
         cloud=dict(points=pts[subh], values=signed[subh], cmin=-crange, cmax=crange, colorscale=SIGNED_CMAP[1],
                    label="signed distance (mm)", name=f"cloud ({len(subh)} of {len(pts)} points)"),
         surface=surf_fig, path=dict(centres=path_ct, names=names) if len(centres) else None,
@@ -410,13 +420,20 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
     fighist = H.figure_histogram(hist, xlabel="signed distance to CT (mm)", threshold=cfg.inlier_threshold_mm,
                                  title="Cloud to CT, signed distance")
     hist_fig = H.figure_history(history) if history else None
+    failed = reg is not None and reg.get("success") is False
+    if failed:
+        log.warning("registration.json says the registration failed (%s); the error map is not meaningful",
+                    reg.get("failure_reason") or reg.get("reason") or "no reason given")
     page = H.build_html(
         title="endorecon report: reconstruction vs CT",
-        subtitle=f"{len(pts)} points, {len(V)} CT vertices; CT frame, mm; scale {scale:.4g}; "
+        subtitle=(f"REGISTRATION FAILED ({reg.get('failure_reason') or reg.get('reason') or 'no reason given'}): "
+                  "distances below are not meaningful. " if failed else "")
+                 + f"{len(pts)} points, {len(V)} CT vertices; CT frame, mm; scale {scale:.4g}; "
                  f"RMS {dm['rms_mm']:.3g} mm, coverage {cm['coverage_percent']:.1f} %",
+        alert=failed,
         fig3d=fig3d, fighist=fighist, metrics=metrics,
         main_keys=["mean_mm", "median_mm", "rms_mm", "p95_mm", "max_mm", "inlier_fraction", "coverage_percent",
-                   "scale", "frame", "units"],
+                   "scale", "registration_success", "frame", "units"],
         history=hist_fig, pngs=pngs,
         notes=[f"{k}: {v}" for k, v in metrics["measured"].items()] + [SIGN_CONVENTION,
                f"Colours: cloud red = lumen side, green = on the wall, blue = behind it (+-{crange} mm);"
@@ -471,7 +488,8 @@ def _run_reconstruction_only(cfg, out_dir, cloud_data: PlyData, surf_data, centr
         "scale": float(reg["scale"]) if reg is not None else None,
         "measured": {
             "reconstruction": "no CT mesh: statistics of the reconstruction alone, no error against a reference",
-            "histogram": f"{qname} of the cloud points ({'from the cloud PLY' if qname in cloud_data.scalars else units})",
+            "histogram": f"{qname} of the cloud points "
+                         f"({'from the cloud PLY' if qname in cloud_data.scalars else units})",
         },
         "reconstruction": {
             **cloud_statistics(pts, key_units),

@@ -73,7 +73,8 @@ class Histogram:
 
     @property
     def centres(self) -> np.ndarray:
-        return 0.5 * (np.where(np.isfinite(self.lo), self.lo, self.hi) + np.where(np.isfinite(self.hi), self.hi, self.lo))
+        lo = np.where(np.isfinite(self.lo), self.lo, self.hi)
+        return 0.5 * (lo + np.where(np.isfinite(self.hi), self.hi, self.lo))
 
 
 def histogram(values: np.ndarray, lo: float, hi: float, bin_width: float) -> Histogram:
@@ -112,7 +113,9 @@ def cloud_statistics(points: np.ndarray, units: str) -> dict:
     return out
 
 
-def history_series(history: list[dict], max_keys: int = 6) -> tuple[np.ndarray, dict[str, np.ndarray], list[tuple[int, str]]]:
+def history_series(
+    history: list[dict], max_keys: int = 6
+) -> tuple[np.ndarray, dict[str, np.ndarray], list[tuple[int, str]]]:
     """Registration history as plottable series.
 
     Returns ``(step, series, stages)``: the running step index (histories of successive ICP

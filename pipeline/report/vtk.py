@@ -2,8 +2,8 @@
 
 The format (``# vtk DataFile Version 3.0``, big-endian binary arrays) is the oldest one every VTK
 reader understands. 3D Slicer reads coordinates of a ``.vtk`` model as LPS millimetres unless the
-title line says ``SPACE=RAS``; the CT stage writes its mesh in the CT's physical (ITK, LPS) frame,
-so the file opens aligned with the CT volume.
+title line says ``SPACE=RAS`` (Slicer >= 4.11); the CT stage extracts its mesh in the volume's physical
+(ITK, LPS) frame, so the file opens aligned with the CT volume it came from.
 """
 
 from __future__ import annotations

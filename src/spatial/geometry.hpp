@@ -68,7 +68,7 @@ inline void closest_on_edges(const double* p, const double* a, const double* b, 
 // Voronoi-region classification as in Ericson, "Real-Time Collision Detection" 5.1.5, with
 // every division guarded (zero-length edges) and the face distance taken from the stored
 // plane (accurate for needles, where Ericson's scaled barycentrics lose precision).
-inline void closest_on_triangle(const double* p, const double* a, const double* b,
+__attribute__((always_inline)) inline void closest_on_triangle(const double* p, const double* a, const double* b,
                                 const double* c, const double* n, TriHit& hit) {
   if (n[0] == 0.0 && n[1] == 0.0 && n[2] == 0.0) {
     closest_on_edges(p, a, b, c, hit);

@@ -94,6 +94,7 @@ inline std::vector<int64_t> morton_order(const double* p, int64_t n) {
 
 // Batched query loop shared by all strategies; Derived provides
 //   void search(const double* p, Hit& hit) const  (improves hit; hit.d2 is the bound)
+//   void search_from(const double* p, Hit& hit) const  (same, hit.slot >= 0 is a seed)
 //   const Things& things() const
 template <class Derived, class Things>
 class IndexImpl : public Index {
@@ -122,8 +123,15 @@ class IndexImpl : public Index {
           th.exact(slot, p, h);
           if (h.d2 < hit.d2) hit = Hit{h.d2, slot};
         }
-        if (prev_slot >= 0 && prev_slot != hit.slot) th.test(prev_slot, p, hit);
-        self.search(p, hit);
+        if (hit.slot >= 0) {
+          // a hint: search bottom-up from its leaf (where the strategy supports it)
+          if (prev_slot >= 0 && prev_slot != hit.slot) th.test(prev_slot, p, hit);
+          self.search_from(p, hit);
+        } else {
+          // no hint: the previous (Morton-adjacent) answer only tightens the initial bound
+          if (prev_slot >= 0) th.test(prev_slot, p, hit);
+          self.search(p, hit);
+        }
         TriHit h;
         bool found = hit.slot >= 0;
         if (found) {
@@ -191,6 +199,7 @@ class LinearSearch : public IndexImpl<LinearSearch<Things>, Things> {
       }
     }
   }
+  void search_from(const double* p, Hit& hit) const { search(p, hit); }
   size_t nbytes() const override { return things_.nbytes() + boxes_.capacity() * sizeof(double); }
   Stats stats() const override { return Stats{0, 0}; }
 };
@@ -232,6 +241,7 @@ class BoundingSphereSearch : public IndexImpl<BoundingSphereSearch<Things>, Thin
       }
     }
   }
+  void search_from(const double* p, Hit& hit) const { search(p, hit); }
   size_t nbytes() const override {
     return things_.nbytes() + spheres_.capacity() * sizeof(double);
   }
@@ -288,11 +298,10 @@ struct StackEntry {
 // from the query to its box (i.e. the box enlarged by the current bound) is not below the bound.
 template <class Node, class Things>
 inline void search_binary(const std::vector<Node>& nodes, const Things& things, const double* p,
-                          Hit& hit) {
+                          Hit& hit, int32_t node = 0) {
   StackEntry stack[STACK_SIZE];
   int sp = 0;
-  if (nodes.empty() || !(nodes[0].dist2(p) < hit.d2)) return;
-  int32_t node = 0;
+  if (nodes.empty() || !(nodes[node].dist2(p) < hit.d2)) return;
   for (;;) {
     const Node& nd = nodes[node];
     if (nd.child < 0) {
@@ -321,6 +330,45 @@ inline void search_binary(const std::vector<Node>& nodes, const Things& things, 
       }
     }
     if (!next) return;
+  }
+}
+
+// Parent of every node and leaf of every slot of a binary tree (for bottom-up searches).
+template <class Node>
+void link_binary(const std::vector<Node>& nodes, int64_t n_slots, std::vector<int32_t>& parent,
+                 std::vector<int32_t>& leaf_of) {
+  parent.assign(nodes.size(), -1);
+  leaf_of.assign(n_slots, 0);
+  for (size_t i = 0; i < nodes.size(); ++i) {
+    const Node& nd = nodes[i];
+    if (nd.child >= 0) {
+      parent[nd.child] = parent[nd.child + 1] = static_cast<int32_t>(i);
+    } else {
+      for (int64_t s = nd.first; s < int64_t(nd.first) + nd.count; ++s)
+        leaf_of[s] = static_cast<int32_t>(i);
+    }
+  }
+}
+
+// Bottom-up search from the leaf of the seed hit.slot: that leaf first, then the sibling of
+// every node on the way up to the root (each sibling subtree searched top-down). Every other
+// thing lies in exactly one of those siblings, so the answer equals the top-down search; with
+// a good seed most siblings are pruned by a single box test.
+template <class Node, class Things>
+inline void search_binary_from(const std::vector<Node>& nodes, const std::vector<int32_t>& parent,
+                               const std::vector<int32_t>& leaf_of, const Things& things,
+                               const double* p, Hit& hit) {
+  int32_t node = leaf_of[hit.slot];
+  {
+    const Node& nd = nodes[node];
+    const int64_t end = int64_t(nd.first) + nd.count;
+    for (int64_t s = nd.first; s < end; ++s) things.test(s, p, hit);
+  }
+  while (node != 0) {
+    const int32_t par = parent[node];
+    const int32_t sib = (nodes[par].child == node) ? node + 1 : node - 1;
+    search_binary(nodes, things, p, hit, sib);
+    node = par;
   }
 }
 
@@ -473,6 +521,7 @@ class Octree : public IndexImpl<Octree<Things>, Things> {
   }
 
   void search(const double* p, Hit& hit) const { search_nary(nodes_, things_, p, hit); }
+  void search_from(const double* p, Hit& hit) const { search(p, hit); }
   size_t nbytes() const override {
     return things_.nbytes() + nodes_.capacity() * sizeof(AabbNode);
   }
@@ -566,10 +615,16 @@ class KDTree : public IndexImpl<KDTree<Things>, Things> {
     depth_ = b.build(nodes_, 0, 0, in.n, 0, parallel_levels(opt.threads));
     nodes_.shrink_to_fit();
     things_.build(in, perm);
+    link_binary(nodes_, in.n, parent_, leaf_of_);
   }
+  std::vector<int32_t> parent_, leaf_of_;
   void search(const double* p, Hit& hit) const { search_binary(nodes_, things_, p, hit); }
+  void search_from(const double* p, Hit& hit) const {
+    search_binary_from(nodes_, parent_, leaf_of_, things_, p, hit);
+  }
   size_t nbytes() const override {
-    return things_.nbytes() + nodes_.capacity() * sizeof(AabbNode);
+    return things_.nbytes() + nodes_.capacity() * sizeof(AabbNode) +
+           (parent_.capacity() + leaf_of_.capacity()) * sizeof(int32_t);
   }
   Stats stats() const override { return Stats{static_cast<int64_t>(nodes_.size()), depth_}; }
 };
@@ -603,10 +658,16 @@ class CovarianceTree : public IndexImpl<CovarianceTree<Things>, Things> {
     std::vector<double>().swap(recs_);
     things_.build(in, perm_);
     std::vector<int64_t>().swap(perm_);
+    link_binary(nodes_, in.n, parent_, leaf_of_);
   }
+  std::vector<int32_t> parent_, leaf_of_;
   void search(const double* p, Hit& hit) const { search_binary(nodes_, things_, p, hit); }
+  void search_from(const double* p, Hit& hit) const {
+    search_binary_from(nodes_, parent_, leaf_of_, things_, p, hit);
+  }
   size_t nbytes() const override {
-    return things_.nbytes() + nodes_.capacity() * sizeof(ObbNode);
+    return things_.nbytes() + nodes_.capacity() * sizeof(ObbNode) +
+           (parent_.capacity() + leaf_of_.capacity()) * sizeof(int32_t);
   }
   Stats stats() const override { return Stats{static_cast<int64_t>(nodes_.size()), depth_}; }
 

@@ -34,14 +34,14 @@ struct Hit {
 };
 
 struct Slots {
-  std::vector<int64_t> ids;      // slot -> original index
-  std::vector<int64_t> slot_of;  // original index -> slot
+  std::vector<int32_t> ids;      // slot -> original index
+  std::vector<int32_t> slot_of;  // original index -> slot
   void set(const std::vector<int64_t>& perm) {
-    ids = perm;
+    ids.assign(perm.begin(), perm.end());
     slot_of.assign(perm.size(), 0);
-    for (size_t s = 0; s < perm.size(); ++s) slot_of[perm[s]] = static_cast<int64_t>(s);
+    for (size_t s = 0; s < perm.size(); ++s) slot_of[perm[s]] = static_cast<int32_t>(s);
   }
-  size_t nbytes() const { return (ids.capacity() + slot_of.capacity()) * sizeof(int64_t); }
+  size_t nbytes() const { return (ids.capacity() + slot_of.capacity()) * sizeof(int32_t); }
 };
 
 struct TriangleThings {

@@ -81,7 +81,8 @@ def test_single_triangle_vertex_and_edge_regions():
     d_ref, c_ref = brute_closest(pts, V[F])
     np.testing.assert_allclose(em.distance_mm, d_ref, atol=1e-6)
     np.testing.assert_allclose(em.closest_points_mm, c_ref, atol=1e-6)
-    assert em.signed_distance_mm[0] > 0 and em.signed_distance_mm[1] < 0 and em.signed_distance_mm[2] == pytest.approx(-3)
+    s = em.signed_distance_mm
+    assert s[0] > 0 and s[1] < 0 and s[2] == pytest.approx(-3)
 
 
 @pytest.mark.parametrize(

@@ -45,9 +45,9 @@ def drawn(img: np.ndarray, box, inset=(20, 60, 120, 60)) -> tuple[float, float]:
     without WebGL) and the legend, leaving the area that only the plot itself fills.
     """
     s = img.shape[1] / 1200.0
-    l, t, r, b = box
-    l, t, r, b = l + inset[0], t + inset[1], r - inset[2], b - inset[3]
-    x = img[int(t * s):int(b * s), int(l * s):int(r * s)]
+    left, top, right, bottom = box
+    left, top, right, bottom = left + inset[0], top + inset[1], right - inset[2], bottom - inset[3]
+    x = img[int(top * s):int(bottom * s), int(left * s):int(right * s)]
     return float((x.min(axis=-1) < 0.8).mean()), float(x.std())
 
 

@@ -172,3 +172,36 @@ def test_cli_errormap(tmp_path, scene, capsys):
     out = capsys.readouterr().out
     assert "RMS" in out and "report.html" in out
     assert json.loads((tmp_path / "out" / "metrics.json").read_text())["max_distance_mm"] == 4.0
+
+
+def test_failed_registration_is_flagged(tmp_path):
+    small = build_scene(tmp_path / "s", n_points=200)
+    reg = json.loads(small.registration.read_text())
+    reg.update(success=False, failure_reason="inlier fraction 0.10 < 0.3")
+    (tmp_path / "reg.json").write_text(json.dumps(reg))
+    res = run(ReportConfig(png_views=1, png_size_px=200), out_dir=tmp_path / "out", cloud=small.cloud,
+              ct_mesh=small.ct, registration=tmp_path / "reg.json")
+    m = json.loads(res.metrics_json.read_text())
+    assert m["registration_success"] is False and m["registration"]["failure_reason"].startswith("inlier")
+    assert "REGISTRATION FAILED (inlier fraction 0.10" in res.report_html.read_text()
+
+
+@pytest.mark.parametrize("with_cameras", [True, False])
+def test_reconstruction_only_plain_cloud_is_coloured_by_depth(tmp_path, scene, with_cameras):
+    write_ply(tmp_path / "plain.ply", read_ply(scene.cloud).vertices[:400])
+    res = run(ReportConfig(png_views=1, png_size_px=200), out_dir=tmp_path / "out", cloud=tmp_path / "plain.ply",
+              cameras=scene.cameras if with_cameras else None)
+    m = json.loads(res.metrics_json.read_text())
+    assert m["histogram"]["quantity"] == ("depth_to_nearest_camera" if with_cameras else "distance_to_centroid")
+    assert m["reconstruction"]["has_colors"] is False
+    with open(res.histogram_csv) as fh:
+        assert sum(int(r["count"]) for r in csv.DictReader(fh)) == 400
+
+
+def test_same_inputs_same_outputs(tmp_path):
+    small = build_scene(tmp_path / "s", n_points=300)
+    cfg = ReportConfig(png_views=1, png_size_px=200, html_max_points=100)
+    outs = [run(cfg, out_dir=tmp_path / f"o{i}", cloud=small.cloud, ct_mesh=small.ct, registration=small.registration,
+                cameras=small.cameras) for i in range(2)]
+    for name in ("metrics.json", "aligned_cloud.ply", "ct_errormap.vtk", "errors.csv", "histogram.csv", "report.html"):
+        assert (outs[0].out_dir / name).read_bytes() == (outs[1].out_dir / name).read_bytes(), name
