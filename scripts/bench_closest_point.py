@@ -38,15 +38,23 @@ DATA = REPO / ".." / "shared" / "data"
 SLOW = {"LinearSearch", "BoundingSphereSearch"}  # O(F) per query: run on a subsample
 
 
+TIMES: dict[int, tuple[float, float]] = {}
+
+
 def timed(fn, repeats: int):
-    """Median wall time of `repeats` calls after one warm-up; returns (seconds, last result)."""
+    """Wall time of `repeats` calls after one warm-up; returns (best seconds, last result).
+
+    The best (not the median) is used because the benchmark machine is shared: other
+    processes only ever add time. The median is kept too (see `last_median`).
+    """
     out = fn()
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         out = fn()
         times.append(time.perf_counter() - t0)
-    return float(np.median(times)), out
+    timed.last_median = float(np.median(times))
+    return float(np.min(times)), out
 
 
 def near_queries(rng, v, f, n, within_mm=1.0):
@@ -148,18 +156,22 @@ def bench_mesh(name, v, f, args, rows, rng, *, strategies, peers=True):
                 t, _ = timed(lambda: o3d_peer.query(qq), args.repeats)
                 o3d_qps[mode] = n / t
                 emit(rows, {**base, "engine": "Open3D", "mode": mode, "n_queries": n, "queries_per_s": n / t,
-                            "build_s": o3d_build, "bytes_per_triangle": None})
+                            "queries_per_s_median": n / timed.last_median, "build_s": o3d_build,
+                            "bytes_per_triangle": None})
         for sname, (tree, bt) in trees.items():
             qq, mm = (q, moved)
             if sname in SLOW:
                 qq, mm = q[: args.slow_queries], moved[: args.slow_queries]
             reps = 1 if sname in SLOW else args.repeats
             tc, cold = timed(lambda: tree.closest_points(qq, threads=threads), reps)
+            mc = timed.last_median
             tw, _ = timed(lambda: tree.closest_points(mm, hint_faces=cold.faces, threads=threads), reps)
-            for mode, t in (("cold", tc), ("warm", tw)):
+            mw = timed.last_median
+            for mode, t, med in (("cold", tc, mc), ("warm", tw, mw)):
                 qps = len(qq) / t
                 row = {**base, "engine": sname, "mode": mode, "n_queries": len(qq), "queries_per_s": qps,
-                       "build_s": bt, "bytes_per_triangle": tree.nbytes / f.shape[0]}
+                       "queries_per_s_median": len(qq) / med, "build_s": bt,
+                       "bytes_per_triangle": tree.nbytes / f.shape[0], "depth": tree.depth}
                 if o3d_qps:
                     row["ratio_qps_vs_open3d"] = qps / o3d_qps[mode]
                     row["ratio_build_vs_open3d"] = bt / o3d_build
@@ -204,21 +216,38 @@ def bench_cloud(name, v, args, rows, rng):
 
 def sweep(args, rows, rng):
     """Per-query cost of the CovarianceTree (and Open3D) over tube sizes."""
+    saved = args.repeats, args.trimesh_queries
+    args.repeats, args.trimesh_queries = args.sweep_repeats, 0
+    names = []
     for nt in args.sweep:
         v, f = bent_tube(nt)
-        bench_mesh(f"tube-{nt // 1000}k", v, f, args, rows, rng, strategies=["CovarianceTree"], peers=not args.no_peers_in_sweep)
+        names.append(f"sweep-{nt // 1000}k")
+        bench_mesh(names[-1], v, f, args, rows, rng, strategies=["CovarianceTree"], peers=not args.no_peers_in_sweep)
+    args.repeats, args.trimesh_queries = saved
+    # per-query cost growth against log F
+    for qname in ("near1mm", "bbox"):
+        pts = [(r["n_faces"], 1.0 / r["queries_per_s"]) for r in rows
+               if r["engine"] == "CovarianceTree" and r["mode"] == "cold" and r["queries"] == qname and r["mesh"] in names]
+        if len(pts) >= 2:
+            (f0, c0), (f1, c1) = pts[0], pts[-1]
+            emit(rows, {"mesh": "sweep", "n_faces": f1, "queries": qname, "engine": "CovarianceTree", "mode": "cold",
+                        "threads": args.threads, "queries_per_s": 1.0 / c1, "build_s": None, "bytes_per_triangle": None,
+                        "cost_ratio": c1 / c0, "log_f_ratio": np.log(f1) / np.log(f0), "f_ratio": f1 / f0})
 
 
 def print_table(rows):
     print()
-    hdr = f"{'mesh':<16}{'F':>9} {'queries':<9}{'engine':<26}{'mode':<5}{'kq/s':>9}{'build s':>9}{'B/tri':>7}{'x O3D':>7}"
+    hdr = f"{'mesh':<20}{'F':>9} {'queries':<10}{'engine':<28}{'mode':<5}{'kq/s':>9}{'build s':>9}{'B/tri':>7}{'x peer':>7}"
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
+        if r["mesh"] == "sweep":
+            print(f"sweep {r['queries']}: per-query cost x{r['cost_ratio']:.2f} for F x{r['f_ratio']:.0f} (log F x{r['log_f_ratio']:.2f})")
+            continue
         bpt = r.get("bytes_per_triangle")
         ratio = r.get("ratio_qps_vs_open3d", r.get("ratio_qps_vs_ckdtree"))
         print(
-            f"{r['mesh']:<16}{r['n_faces']:>9} {r['queries']:<9}{r['engine']:<26}{r['mode']:<5}"
+            f"{r['mesh']:<20}{r['n_faces']:>9} {r['queries']:<10}{r['engine']:<28}{r['mode']:<5}"
             f"{r['queries_per_s'] / 1e3:>9.1f}{(r['build_s'] if r['build_s'] is not None else float('nan')):>9.3f}"
             f"{(bpt if bpt is not None else float('nan')):>7.0f}{(ratio if ratio is not None else float('nan')):>7.2f}"
         )
@@ -231,6 +260,7 @@ def main(argv=None) -> int:
     p.add_argument("--queries", type=int, default=None, help="queries per set (default 100k, quick 20k)")
     p.add_argument("--repeats", type=int, default=None, help="timed repeats after a warm-up (median; default 3, quick 1)")
     p.add_argument("--only", choices=["tube", "airway", "bunny", "sweep", "cloud"], nargs="*", default=None)
+    p.add_argument("--sweep-repeats", type=int, default=1, help="timed repeats in the size sweep")
     p.add_argument("--no-peers-in-sweep", action="store_true", help="skip Open3D in the size sweep")
     args = p.parse_args(argv)
     args.queries = args.queries or (20_000 if args.quick else 100_000)

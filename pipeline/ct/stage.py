@@ -45,14 +45,12 @@ class CtResult:
 def check_units(extent_mm: np.ndarray, units: str, name: str) -> list[str]:
     """Raise on an impossible airway size, return warnings for a suspicious one."""
     size = float(np.max(extent_mm))
-    hint_m = "m" if units != "m" else None
     if size < _MIN_PLAUSIBLE_MM:
         factor = {"mm": "metres; pass --units m", "cm": "metres; pass --units m", "m": "far too small even in metres"}[units]
         raise InputError(f"{name}: the mesh spans only {size:.3g} mm with --units {units}; looks like {factor}")
     if size > _MAX_PLAUSIBLE_MM:
         raise InputError(f"{name}: the mesh spans {size:.4g} mm with --units {units}; too large for an airway: "
                          "looks like millimetres or micrometres read with a larger unit; pass --units mm")
-    del hint_m
     if size < _SMALL_MM:
         return [f"{name}: spans only {size:.3g} mm with --units {units}; if this is a whole airway it looks like centimetres (pass --units cm)"]
     if size > _LARGE_MM:
@@ -120,7 +118,8 @@ def run(cfg: CtConfig, *, source: Path | list[Path], out_dir: Path) -> CtResult:
         summary.update(source_kind="mesh", units=cfg.units, threshold=None)
         kind = "mesh"
     extent = V.max(axis=0) - V.min(axis=0)
-    warnings += check_units(extent, summary["units"], name)
+    if kind == "mesh":  # a volume's spacing is in mm by definition
+        warnings += check_units(extent, summary["units"], name)
     for w in warnings:
         log.warning(w)
     N = vertex_normals(V, F)

@@ -38,7 +38,7 @@ class DenseConfig:
     """Of the source views, this many are the widest-baseline views that still share a quarter
     of the best pair's sparse points (far surface down the tube needs long baselines)."""
 
-    num_consistency_views: int = 4
+    num_consistency_views: int = 10
     """Neighbouring depth maps checked for geometric consistency (chosen like the sources)."""
 
     num_best_sources: int = 2
@@ -65,7 +65,7 @@ class DenseConfig:
     max_reproj_error_px: float = 1.0
     """Geometric consistency: largest forward-backward reprojection error (working pixels)."""
 
-    max_rel_depth_diff: float = 0.01
+    max_rel_depth_diff: float = 0.025
     """Geometric consistency: largest relative depth difference."""
 
     voxel_size: float = 0.0

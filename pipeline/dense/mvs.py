@@ -286,7 +286,7 @@ def fuse(
 ) -> FusedPoints:
     """Points of each depth map that at least ``min_consistent`` neighbouring maps confirm.
 
-    A pixel of view r with depth d is confirmed by view n when the point projects into n, the
+    A pixel of view r with depth d is confirmed by view n when its point projects into n, the
     depth of n there back-projects to a point that projects back into r within ``max_reproj_px``
     of the pixel and with a depth within ``max_rel_depth`` x d. The fused point is the mean of
     the confirming back-projections and the pixel's own point.
@@ -295,60 +295,53 @@ def fuse(
     h, w = depths[0].shape
     pix = pixel_grid(h, w, device)
     out_xyz, out_rgb, out_n, out_cnt, out_ang = [], [], [], [], []
-    Ks = [torch.from_numpy(v.K.astype(np.float32)).to(device) for v in views]
-    Kinv = [torch.linalg.inv(K) for K in Ks]
-    Ts = [torch.from_numpy(v.cam_from_world.astype(np.float64)).to(device) for v in views]
+    f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(device)  # noqa: E731
+    K = [f32(v.K) for v in views]
+    Kinv = [f32(np.linalg.inv(v.K)) for v in views]
+    T = [f32(v.cam_from_world) for v in views]
+    Tinv = [f32(np.linalg.inv(v.cam_from_world)) for v in views]
     for r, vr in enumerate(views):
-        d_r = depths[r].reshape(-1)
-        valid = d_r > 0
-        if valid.sum() == 0:
+        d_full = depths[r].reshape(-1)
+        sel = torch.nonzero(d_full > 0).squeeze(1)
+        if sel.numel() == 0:
             continue
-        Xr = (Kinv[r] @ pix) * d_r[None]  # (3, HW) camera r
-        Tr_inv = torch.linalg.inv(Ts[r])
-        Xw = (Tr_inv[:3, :3].float() @ Xr) + Tr_inv[:3, 3:].float()
+        p = pix[:, sel]
+        d_r = d_full[sel]
+        Xw = Tinv[r][:3, :3] @ ((Kinv[r] @ p) * d_r) + Tinv[r][:3, 3:]  # (3, M) world
         acc = Xw.clone()
-        cnt = torch.ones(h * w, device=device)
-        cr = Tr_inv[:3, 3].float()
-        ray_r = Xw - cr[:, None]
+        cnt = torch.ones_like(d_r)
+        ray_r = Xw - Tinv[r][:3, 3:]
         ray_r = ray_r / ray_r.norm(dim=0, keepdim=True).clamp_min(1e-12)
-        max_cos_gap = torch.ones(h * w, device=device)
+        min_cos = torch.ones_like(d_r)
+        # world -> camera r, for the back-projections of the neighbours
         for n in neighbours[r]:
-            Tn = Ts[n].float()
-            Xn = Tn[:3, :3] @ Xw + Tn[:3, 3:]
-            zn = Xn[2]
-            xn = Ks[n] @ Xn
+            xn = K[n] @ (T[n][:3, :3] @ Xw + T[n][:3, 3:])
+            zn = xn[2]
             un = xn[0] / zn.clamp_min(1e-9)
             vn = xn[1] / zn.clamp_min(1e-9)
-            grid = torch.stack([2 * un / w - 1, 2 * vn / h - 1], -1).view(1, 1, -1, 2)
+            grid = torch.stack([un * (2.0 / w) - 1, vn * (2.0 / h) - 1], -1).view(1, 1, -1, 2)
             dn = F.grid_sample(depths[n][None, None], grid, mode="nearest", padding_mode="zeros", align_corners=False).view(-1)
-            ok = valid & (zn > 0) & (dn > 0)
-            Xn2 = (Kinv[n] @ torch.stack([un, vn, torch.ones_like(un)])) * dn[None]
-            Tninv = torch.linalg.inv(Ts[n]).float()
-            Xw2 = Tninv[:3, :3] @ Xn2 + Tninv[:3, 3:]
-            Xr2 = Ts[r][:3, :3].float() @ Xw2 + Ts[r][:3, 3:].float()
-            xr2 = Ks[r] @ Xr2
-            zr2 = Xr2[2].clamp_min(1e-9)
-            err = torch.sqrt((xr2[0] / zr2 - pix[0]) ** 2 + (xr2[1] / zr2 - pix[1]) ** 2)
-            rel = (Xr2[2] - d_r).abs() / d_r.clamp_min(1e-12)
-            good = ok & (err < max_reproj_px) & (rel < max_rel_depth)
-            acc += torch.where(good[None], Xw2, torch.zeros_like(Xw2))
-            cnt += good.float()
-            cn = Tninv[:3, 3]
-            ray_n = Xw - cn[:, None]
-            ray_n = ray_n / ray_n.norm(dim=0, keepdim=True).clamp_min(1e-12)
-            cosang = (ray_r * ray_n).sum(0)
-            max_cos_gap = torch.where(good, torch.minimum(max_cos_gap, cosang), max_cos_gap)
-        keep = valid & (cnt >= 1 + min_consistent)
-        if keep.sum() == 0:
+            Xw2 = Tinv[n][:3, :3] @ ((Kinv[n] @ torch.stack([un, vn, torch.ones_like(un)])) * dn) + Tinv[n][:3, 3:]
+            xr2 = K[r] @ (T[r][:3, :3] @ Xw2 + T[r][:3, 3:])
+            zr2 = xr2[2]
+            zc = zr2.clamp_min(1e-9)
+            err2 = (xr2[0] / zc - p[0]) ** 2 + (xr2[1] / zc - p[1]) ** 2
+            good = (zn > 0) & (dn > 0) & (err2 < max_reproj_px**2) & ((zr2 - d_r).abs() < max_rel_depth * d_r)
+            acc += Xw2 * good
+            cnt += good
+            ray_n = Xw - Tinv[n][:3, 3:]
+            cosang = (ray_r * ray_n).sum(0) / ray_n.norm(dim=0).clamp_min(1e-12)
+            min_cos = torch.where(good, torch.minimum(min_cos, cosang), min_cos)
+        keep = cnt >= 1 + min_consistent
+        if not bool(keep.any()):
             continue
-        nrm = depth_normals(depths[r], Kinv[r], pix).reshape(-1, 3)
-        nrm_w = nrm @ Tr_inv[:3, :3].float().T
-        rgb = torch.from_numpy(vr.color.reshape(-1, 3)).to(device)
-        out_xyz.append((acc / cnt[None])[:, keep].T.cpu().numpy())
-        out_rgb.append(rgb[keep].cpu().numpy())
-        out_n.append(nrm_w[keep].cpu().numpy())
+        nrm = depth_normals(depths[r], Kinv[r], pix).reshape(-1, 3)[sel][keep]
+        rgb = torch.from_numpy(vr.color.reshape(-1, 3)).to(device)[sel][keep]
+        out_xyz.append((acc[:, keep] / cnt[keep]).T.cpu().numpy())
+        out_rgb.append(rgb.cpu().numpy())
+        out_n.append((nrm @ Tinv[r][:3, :3].T).cpu().numpy())
         out_cnt.append(cnt[keep].cpu().numpy().astype(np.int32))
-        out_ang.append(np.degrees(np.arccos(np.clip(max_cos_gap[keep].cpu().numpy(), -1, 1))))
+        out_ang.append(np.degrees(np.arccos(np.clip(min_cos[keep].cpu().numpy(), -1, 1))))
     if not out_xyz:
         z = np.zeros((0, 3))
         return FusedPoints(z, z.astype(np.uint8), z, np.zeros(0, np.int32), np.zeros(0))

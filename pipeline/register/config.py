@@ -26,19 +26,19 @@ class RegisterConfig:
     """Largest admissible scale (CT mm per cloud unit)."""
 
     # --- automatic initialisation -------------------------------------------------------------
-    positions: int = 12
+    positions: int = 16
     """Candidate placements of the cloud's centre on the CT surface (farthest-point samples)."""
 
-    roll_samples: int = 6
+    roll_samples: int = 4
     """Rotations about the cloud's main axis tried at each placement (for each axis direction)."""
 
-    so3_samples: int = 12
+    so3_samples: int = 6
     """Extra rotations, spread uniformly over SO(3), tried at each placement."""
 
-    scale_factors: list[float] = field(default_factory=lambda: [1.0])
+    scale_factors: list[float] = field(default_factory=lambda: [0.8, 1.0, 1.25])
     """Multipliers of the thickness-based scale estimate tried at each placement."""
 
-    coarse_points: int = 400
+    coarse_points: int = 300
     """Cloud points used by the first coarse round (random subsample)."""
 
     coarse_iterations: int = 6

@@ -61,6 +61,9 @@ class ClosestPointResult:
         return self.faces >= 0
 
 
+_MAX_COORD = 1e150
+
+
 def _as_xyz(array, name: str, *, allow_empty: bool) -> np.ndarray:
     """Validate an (N, 3) array of finite reals; return it as C-contiguous float64."""
     a = np.asarray(array)
@@ -76,6 +79,8 @@ def _as_xyz(array, name: str, *, allow_empty: bool) -> np.ndarray:
         raise ValueError(
             f"{name} contain {int(bad.sum())} non-finite row(s), the first at index {int(np.flatnonzero(bad)[0])}"
         )
+    if a.size and np.abs(a).max() > _MAX_COORD:
+        raise ValueError(f"{name} contain coordinates beyond {_MAX_COORD:g} (squared distances would overflow)")
     return a
 
 

@@ -578,6 +578,7 @@ struct BinaryBuilder {
 
 inline int parallel_levels(int threads) {
   if (threads <= 0) threads = default_threads();
+  threads = std::min(threads, 64);
   int levels = 0;
   while ((1 << levels) < threads) ++levels;
   return levels;

@@ -88,12 +88,48 @@ def run_sfm(phantom_dir: Path, work: Path, erode_px: int = 6, seed: int = 0) -> 
     return centres
 
 
-def sfm_accuracy(phantom_dir: Path, work: Path) -> tuple[float, float, int]:
-    """(registered fraction, RMS of the camera centres after a similarity fit in mm, n registered)."""
+def run_pipeline_sfm(phantom_dir: Path, work: Path, erode_px: int = 6) -> dict[str, np.ndarray]:
+    """The product's own sfm stage (``pipeline.sfm.run``) on the phantom frames, laid out as the
+    frames stage would (``images/``, ``masks/``, ``camera.yaml``)."""
+    from pipeline.camera import load_intrinsics, save_intrinsics
+    from pipeline.sfm import SfmConfig, run
+
+    phantom_dir, work = Path(phantom_dir), Path(work)
+    fdir = work / "frames"
+    (fdir / "images").mkdir(parents=True, exist_ok=True)
+    (fdir / "masks").mkdir(parents=True, exist_ok=True)
+    mask = cv2.imread(str(phantom_dir / "mask.png"), cv2.IMREAD_GRAYSCALE)
+    mask = cv2.erode(mask, np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8))
+    for p in sorted((phantom_dir / "frames").glob("*.png")):
+        shutil.copyfile(p, fdir / "images" / p.name)
+        cv2.imwrite(str(fdir / "masks" / p.name), mask)
+    save_intrinsics(fdir / "camera.yaml", load_intrinsics(phantom_dir / "intrinsics.yaml"))
+    cfg = SfmConfig()
+    cfg.min_registered_fraction = 0.0
+    cfg.max_num_features = 4096  # plenty for 320x256 frames, and twice as fast
+    cfg.sequential_overlap = 6
+    res = run(cfg, frames_dir=fdir, out_dir=work / "sfm")
+    import json
+
+    cams = json.loads(res.cameras_path.read_text())
+    return {f"{im['name']}.png": np.asarray(im["center"], np.float64) for im in cams["images"]}
+
+
+def sfm_accuracy(phantom_dir: Path, work: Path, use_pipeline: bool = True) -> tuple[float, float, int]:
+    """(registered fraction, RMS of the camera centres after a similarity fit in mm, n registered).
+
+    Uses the product's sfm stage when it is importable (``use_pipeline``), else :func:`run_sfm`.
+    """
     from pipeline.phantom import load_ground_truth
 
     gt = load_ground_truth(phantom_dir)
-    centres = run_sfm(phantom_dir, work)
+    try:
+        import pipeline.sfm  # noqa: F401
+
+        have_stage = use_pipeline
+    except ImportError:
+        have_stage = False
+    centres = run_pipeline_sfm(phantom_dir, work) if have_stage else run_sfm(phantom_dir, work)
     names = [n for n in gt.names if n in centres]
     if len(names) < 3:
         return len(names) / len(gt.names), float("inf"), len(names)

@@ -24,48 +24,44 @@ def _iso_surface_mm(ct_path):
     return v[:, ::-1] + origin, hu, img
 
 
-def _distances_to_mesh(points, mesh_path):
-    m = o3d.io.read_triangle_mesh(str(mesh_path))
-    V, F = np.asarray(m.vertices), np.asarray(m.triangles)
+def _closest(points, V, F):
     off = V.mean(0)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor((V - off).astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
     ans = scene.compute_closest_points(o3d.core.Tensor((points - off).astype(np.float32)))
     cp = ans["points"].numpy().astype(np.float64) + off
-    return np.linalg.norm(points - cp, axis=1), cp, V, F
-
-
-def _near_open_ends(cp, V, F, within_mm):
-    """Closest points within ``within_mm`` of a boundary edge of the open mesh (where the CT caps the lumen)."""
-    tm = trimesh.Trimesh(V, F, process=False)
-    be = tm.edges_sorted[trimesh.grouping.group_rows(tm.edges_sorted, require_count=1)]
-    a, b = V[be[:, 0]], V[be[:, 1]]
-    samples = np.concatenate([a + (b - a) * t for t in np.linspace(0, 1, 9)])
-    d, _ = cKDTree(samples).query(cp)
-    return d < within_mm
+    return np.linalg.norm(points - cp, axis=1), ans["primitive_ids"].numpy().astype(np.int64)
 
 
 def _check_iso_surface(phantom_dir):
+    """The -400 HU iso-surface = the wall of ct_mesh.ply (where the lumen is open, the CT closes it
+    with flat caps across the open ends; iso points nearest to a cap are checked against the caps)."""
+    from pipeline.phantom.anatomy import cap_open_ends
+
     info = json.loads((phantom_dir / "phantom.json").read_text())
     ctc = info["config"]["ct"]
     voxel = ctc["voxel_mm"]
     iso, hu, img = _iso_surface_mm(phantom_dir / "ct.nii.gz")
     assert np.allclose(img.GetSpacing(), voxel) and np.allclose(img.GetOrigin(), info["ct"]["origin_mm"])
-    d, cp, V, F = _distances_to_mesh(iso, phantom_dir / "ct_mesh.ply")
-    wall = d < ctc["body_thickness_mm"] / 2
-    interior = ~_near_open_ends(cp, V, F, within_mm=3 * voxel)
-    # every iso-surface point near the airway, away from the capped open ends, is on the wall
-    sel = wall & interior
-    assert sel.sum() > 1000
-    assert d[sel].max() <= 0.5 * voxel, f"max {d[sel].max():.3f} mm, p99 {np.percentile(d[sel], 99):.3f} mm"
+    m = o3d.io.read_triangle_mesh(str(phantom_dir / "ct_mesh.ply"))
+    V, F = np.asarray(m.vertices), np.asarray(m.triangles).astype(np.int64)
+    d_wall, _ = _closest(iso, V, F)
+    CV, CF, n_caps = cap_open_ends(V, F)
+    d_capped, fid = _closest(iso, CV, CF)
+    on_cap = fid >= len(F)
+    near = d_capped < ctc["body_thickness_mm"] / 2
+    wall = near & ~on_cap
+    assert wall.sum() > 1000 and on_cap[near].mean() < 0.2
+    # every iso-surface point near the airway is within half a voxel of the (capped) surface, and
+    # those nearest to the wall are within half a voxel of ct_mesh.ply itself
+    assert d_capped[near].max() <= 0.5 * voxel, f"max {d_capped[near].max():.3f} mm"
+    assert d_wall[wall].max() <= 0.5 * voxel, f"max {d_wall[wall].max():.3f} mm, p99 {np.percentile(d_wall[wall], 99):.3f}"
     # the rest is the body surface (skin), body_thickness_mm from the wall
-    skin = ~wall & interior
-    assert np.percentile(np.abs(d[skin] - ctc["body_thickness_mm"]), 99) < 2 * voxel
-    # and the wall is complete: every mesh vertex away from the ends has an iso-surface point nearby
-    tree = cKDTree(iso)
-    vd, _ = tree.query(V)
-    vin = ~_near_open_ends(V, V, F, within_mm=3 * voxel)
-    assert np.percentile(vd[vin], 99.5) < voxel
+    skin = ~near
+    assert np.percentile(np.abs(d_capped[skin] - ctc["body_thickness_mm"]), 99) < 2 * voxel
+    # and the wall is complete: every mesh vertex has an iso-surface point nearby
+    vd, _ = cKDTree(iso).query(V)
+    assert np.percentile(vd, 99.5) < voxel
     return hu, img, ctc
 
 

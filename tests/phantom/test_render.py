@@ -161,3 +161,26 @@ def test_texture_is_a_function_of_the_surface_point():
     near = np.abs(tex.albedo(p + 0.02 * d) - a).mean()
     mid = np.abs(tex.albedo(p + 0.2 * d) - a).mean()
     assert near < 0.3 * mid and mid > 0.01
+
+
+def test_camera_path_from_a_file(small_airway, tmp_path):
+    from scipy.spatial import cKDTree
+
+    from pipeline.errors import InputError
+
+    cfg = small_config()
+    pts = small_airway.centerline_mm + np.array([1.0, -0.5, 0.0])  # off the centreline, still inside
+    np.save(tmp_path / "path.npy", pts)
+    np.savetxt(tmp_path / "path.txt", pts)
+    cfg.path.path_file = str(tmp_path / "path.npy")
+    cfg.path.lateral_offset = 0.0
+    cfg.path.jitter_mm = 0.0
+    poses = camera_path(small_airway, cfg.path, 8, seed=0)
+    d, _ = cKDTree(pts).query(poses[:, :3, 3])
+    assert d.max() < 0.3  # on the given path (up to its 1 mm smoothing)
+    cfg.path.path_file = str(tmp_path / "path.txt")
+    assert np.allclose(camera_path(small_airway, cfg.path, 8, seed=0), poses)
+    (tmp_path / "bad.txt").write_text("1 2\n3 4\n")
+    cfg.path.path_file = str(tmp_path / "bad.txt")
+    with pytest.raises(InputError, match="M,3"):
+        camera_path(small_airway, cfg.path, 8, seed=0)

@@ -20,6 +20,7 @@ V, F = small_tube(300)
         (np.where(np.arange(V.shape[0])[:, None] == 7, np.nan, V), F, r"vertices contain 1 non-finite row\(s\), the first at index 7"),
         (np.where(np.arange(V.shape[0])[:, None] == 3, np.inf, V), F, "non-finite"),
         (V.astype(complex), F, "real numeric"),
+        (V * 1e160, F, "coordinates beyond"),
         (np.array([["a", "b", "c"]]), F[:1] * 0, "real numeric"),
         (np.zeros((0, 3)), np.zeros((0, 3), int), "vertices is empty"),
         (V, np.zeros((0, 3), int), "faces is empty"),

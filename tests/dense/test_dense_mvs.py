@@ -1,0 +1,88 @@
+"""Plane sweep, winner-take-all, box filter and fusion against analytic scenes."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from pipeline.dense.mvs import PlaneSweep, box, fuse, winner
+
+CPU = torch.device("cpu")
+
+
+def test_box_filter_matches_brute_force():
+    rng = np.random.default_rng(0)
+    x = rng.random((3, 17, 23)).astype(np.float32)
+    got = box(torch.from_numpy(x), 5).numpy()
+    pad = np.pad(x, ((0, 0), (2, 2), (2, 2)), mode="reflect")
+    want = np.zeros_like(x)
+    for dy in range(5):
+        for dx in range(5):
+            want += pad[:, dy : dy + 17, dx : dx + 23]
+    np.testing.assert_allclose(got, want / 25, atol=1e-5)
+
+
+def test_winner_parabola_finds_the_sub_hypothesis_peak():
+    D = 9
+    idx = torch.arange(D, dtype=torch.float32).view(D, 1, 1)
+    peaks = torch.tensor([[3.3, 5.75], [0.0, 8.0]])
+    score = -((idx - peaks) ** 2)
+    frac, best, i = winner(score)
+    assert abs(frac[0, 0] - 3.3) < 1e-3 and abs(frac[0, 1] - 5.75) < 1e-3
+    assert frac[1, 0] == 0 and frac[1, 1] == 8  # at the ends: no extrapolation
+    assert i.dtype == torch.int64 and best.shape == (2, 2)
+
+
+def _sweep(model, r, sources, dmin, dmax, **kw):
+    sw = PlaneSweep(model, CPU, window=5, num_best=2)
+    with torch.inference_mode():
+        return sw.depth(r, sources, dmin, dmax, kw.get("D", 32), kw.get("Dr", 8), 2.0, 0.5, 1.0)
+
+
+def test_plane_sweep_recovers_a_fronto_parallel_plane(plane_scene):
+    model, depths = plane_scene((0, 0, 0), (0.12, 0, 0), (-0.12, 0, 0), (0, 0.12, 0), (0, -0.1, 0.1))
+    dm = _sweep(model, 0, [1, 2, 3, 4], 1.0, 4.0)
+    d = dm.depth.numpy()
+    ok = d > 0
+    assert ok.mean() > 0.8
+    rel = np.abs(d[ok] - depths[0][ok]) / depths[0][ok]
+    coarse_step_rel = (1 / 1.0 - 1 / 4.0) / 31 * 2.0  # one coarse inverse-depth step, relative at depth 2
+    assert np.median(rel) < 0.1 * coarse_step_rel  # refinement + parabola: far below one step
+    assert np.percentile(rel, 95) < 0.5 * coarse_step_rel
+
+
+def test_plane_sweep_on_a_slanted_plane_and_rotated_views(plane_scene):
+    model, depths = plane_scene(
+        (0, 0, 0, 0), (0.15, 0, 0, 4.0), (-0.15, 0, 0, -4.0), (0, 0.15, 0, 0), n=(0.25, 0.0, 1.0), c=2.0
+    )
+    dm = _sweep(model, 0, [1, 2, 3], 1.0, 5.0, D=48)
+    d = dm.depth.numpy()
+    ok = d > 0
+    assert ok.mean() > 0.7
+    rel = np.abs(d[ok] - depths[0][ok]) / depths[0][ok]
+    assert np.median(rel) < 0.005
+
+
+def test_depth_outside_the_range_is_rejected_not_clamped(plane_scene):
+    model, _ = plane_scene((0, 0, 0), (0.12, 0, 0), (-0.12, 0, 0))
+    dm = _sweep(model, 0, [1, 2], 3.0, 6.0)  # the plane at depth 2 lies outside
+    assert (dm.depth > 0).float().mean() < 0.05
+
+
+def test_fusion_keeps_consistent_points_on_the_surface_and_drops_the_rest(plane_scene):
+    model, depths = plane_scene((0, 0, 0), (0.1, 0, 0), (-0.1, 0, 0), (0, 0.1, 0))
+    dt = [torch.from_numpy(d.astype(np.float32)) for d in depths]
+    dt[3] = dt[3] * 1.05  # one wrong depth map
+    nb = [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]
+    fused = fuse(model, dt, nb, min_consistent=2, max_reproj_px=1.0, max_rel_depth=0.01, device=CPU)
+    assert len(fused.xyz) > 0.6 * 3 * depths[0].size
+    np.testing.assert_allclose(fused.xyz[:, 2], 2.0, atol=2e-3)  # all on the plane z = 2
+    assert fused.num_views.min() >= 3
+    # normals face the cameras (-z), colours carried over
+    defined = np.linalg.norm(fused.normals, axis=1) > 0.5  # undefined only on the depth-map border
+    assert defined.mean() > 0.9
+    assert np.all(fused.normals[defined, 2] < -0.99)
+    assert fused.rgb.dtype == np.uint8
+    # demanding agreement of all three others rejects everything (view 3 disagrees)
+    none = fuse(model, dt, nb, min_consistent=3, max_reproj_px=1.0, max_rel_depth=0.01, device=CPU)
+    assert len(none.xyz) == 0

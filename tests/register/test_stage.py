@@ -1,0 +1,92 @@
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from pipeline.errors import InputError
+from pipeline.register import solvers as sv
+from pipeline.register.config import RegisterConfig
+from pipeline.register.stage import load_landmarks, load_transform, run
+
+from .conftest import make_problem, max_error_mm
+
+
+def _write(tmp_path, scene, p):
+    from pipeline._o3d import o3d
+    from pipeline.ct.mesh_io import save_mesh_ply
+
+    cloud = tmp_path / "cloud.ply"
+    o3d.io.write_point_cloud(str(cloud), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p.cloud)))
+    mesh = tmp_path / "ct_mesh.ply"
+    save_mesh_ply(mesh, scene.tube.vertices, scene.tube.faces)
+    return cloud, mesh
+
+
+def test_run_writes_registration(tmp_path, tube_scene):
+    p = make_problem(tube_scene.tube, 21, n_points=6000)
+    cloud, mesh = _write(tmp_path, tube_scene, p)
+    res = run(RegisterConfig(), cloud=cloud, ct_mesh=mesh, out_dir=tmp_path / "out")
+    data = json.loads(res.registration.read_text())
+    for key in ("T_ct_from_cloud", "scale", "rms_mm", "inlier_fraction", "iterations", "converged", "reason",
+                "success", "confidence", "failure_reason", "history", "timings"):
+        assert key in data
+    T = np.asarray(data["T_ct_from_cloud"])
+    assert T.shape == (4, 4) and np.allclose(T[3], [0, 0, 0, 1])
+    assert abs(np.cbrt(np.linalg.det(T[:3, :3])) - data["scale"]) < 1e-9 * data["scale"]
+    assert data["success"] and max_error_mm(T, p) < 0.25
+    h = data["history"][0]
+    assert {"iteration", "scale", "rms_mm", "inlier_fraction", "delta_rotation_deg", "delta_translation_mm"} <= set(h)
+    from pipeline._o3d import o3d
+
+    aligned = np.asarray(o3d.io.read_point_cloud(str(res.aligned_cloud)).points)
+    np.testing.assert_allclose(aligned, sv.apply(T, p.cloud), atol=1e-6 * np.abs(aligned).max())
+    assert (tmp_path / "out" / "register.json").exists()
+
+
+def test_run_with_init_file_and_landmarks(tmp_path, tube_scene):
+    p = make_problem(tube_scene.tube, 22, n_points=5000)
+    cloud, mesh = _write(tmp_path, tube_scene, p)
+    T0 = sv.make_similarity(1.02, sv.rodrigues(np.radians([2.0, 0, 1.0])), [0.5, 0, 0]) @ p.T_true
+    np.savetxt(tmp_path / "T.txt", T0)
+    (tmp_path / "T.json").write_text(json.dumps({"T_ct_from_cloud": T0.tolist()}))
+    for init in ("T.txt", "T.json"):
+        res = run(RegisterConfig(), cloud=cloud, ct_mesh=mesh, out_dir=tmp_path / f"out_{init}", init=tmp_path / init)
+        assert res.success and max_error_mm(res.T_ct_from_cloud, p) < 0.25
+        assert json.loads(res.registration.read_text())["candidates"] == 0
+    idx = [0, 500, 1000, 1500]
+    rows = np.hstack([p.truth_cloud[idx], p.truth_ct[idx]])
+    np.savetxt(tmp_path / "lm.csv", rows, delimiter=",", header="cloud xyz, ct xyz")
+    res = run(RegisterConfig(), cloud=cloud, ct_mesh=mesh, out_dir=tmp_path / "lm", landmarks=tmp_path / "lm.csv")
+    assert res.success and max_error_mm(res.T_ct_from_cloud, p) < 0.25
+
+
+def test_bad_files(tmp_path):
+    (tmp_path / "T.txt").write_text("1 2 3\n")
+    with pytest.raises(InputError, match="4x4"):
+        load_transform(tmp_path / "T.txt")
+    np.savetxt(tmp_path / "mirror.txt", np.diag([1.0, 1.0, -1.0, 1.0]))
+    with pytest.raises(InputError, match="not a similarity"):
+        load_transform(tmp_path / "mirror.txt")
+    (tmp_path / "lm.txt").write_text("1 2 3 4 5 6\n")
+    with pytest.raises(InputError, match=">= 3"):
+        load_landmarks(tmp_path / "lm.txt")
+    with pytest.raises(InputError, match="not found"):
+        run(RegisterConfig(), cloud=tmp_path / "none.ply", ct_mesh=tmp_path / "none.ply", out_dir=tmp_path)
+    np.save(tmp_path / "few.npy", np.zeros((3, 3)))
+    with pytest.raises(InputError, match="at least 10"):
+        run(RegisterConfig(), cloud=tmp_path / "few.npy", ct_mesh=tmp_path / "none.ply", out_dir=tmp_path)
+
+
+def test_cli_module(tmp_path, tube_scene):
+    from pipeline.config import Config
+    from pipeline.register import cli
+
+    p = make_problem(tube_scene.tube, 23, n_points=4000)
+    cloud, mesh = _write(tmp_path, tube_scene, p)
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    args = parser.parse_args([str(cloud), "--ct", str(mesh), "--out", str(tmp_path / "o")])
+    assert cli.main(args, Config()) == 0
+    assert json.loads((tmp_path / "o" / "registration.json").read_text())["success"]
+    assert isinstance(cli.HELP, str) and cli.HELP

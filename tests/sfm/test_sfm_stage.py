@@ -1,0 +1,102 @@
+"""SfM stage on a small phantom (fixed calibration, poses vs truth) and on failure cases."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.camera import load_intrinsics
+from pipeline.errors import StageFailed
+from pipeline.frames import FramesConfig
+from pipeline.frames import run as frames
+from pipeline.sfm import SfmConfig
+from pipeline.sfm import run as sfm
+
+
+@pytest.fixture(scope="module")
+def phantom_frames(tmp_path_factory):
+    """16 frames of a 160x128 phantom through the frames stage."""
+    from pipeline.phantom import PhantomConfig
+    from pipeline.phantom import run as phantom
+
+    root = tmp_path_factory.mktemp("sfm_phantom")
+    cfg = PhantomConfig(seed=5)
+    cfg.write_ct = False
+    cfg.write_video = False
+    cfg.endoscope.frames = 16
+    cfg.endoscope.width, cfg.endoscope.height = 160, 128
+    cfg.path.length_mm = 8.0
+    phantom(cfg, out_dir=root / "ph")
+    frames(FramesConfig(), source=root / "ph" / "frames", intrinsics=root / "ph" / "intrinsics.yaml",
+           out_dir=root / "frames", mask=root / "ph" / "mask.png")
+    return root
+
+
+def test_sfm_on_phantom_recovers_the_path_with_fixed_intrinsics(phantom_frames):
+    import pycolmap
+
+    from pipeline.dense.evaluate import centre_alignment
+    from pipeline.phantom import load_ground_truth
+
+    root = phantom_frames
+    res = sfm(SfmConfig(), frames_dir=root / "frames", out_dir=root / "sfm")
+    assert res.registered == res.total == 16 and res.dropped == {}
+    gt = load_ground_truth(root / "ph")
+    T, rms, n = centre_alignment(root / "sfm", gt)
+    assert n == 16
+    scale = np.cbrt(np.linalg.det(T[:3, :3]))
+    assert rms <= 0.2 and rms / scale < 0.05 * np.ptp(gt.camera_centres_mm, axis=0).max() / scale
+    # the calibrated camera stayed fixed (COLMAP's principal point = OpenCV's + 0.5)
+    rec = pycolmap.Reconstruction(str(res.model_dir))
+    cam = rec.cameras[next(iter(rec.cameras))]
+    intr = load_intrinsics(root / "frames" / "camera.yaml")
+    np.testing.assert_allclose(list(cam.params), [intr.fx, intr.fy, intr.cx + 0.5, intr.cy + 0.5], rtol=1e-9)
+    # cameras.json: 4x4 cam_from_world and its centre agree
+    cams = json.loads(res.cameras_path.read_text())
+    assert cams["registered"] == 16 and cams["units"].startswith("sfm")
+    for im in cams["images"]:
+        M = np.array(im["cam_from_world"])
+        assert M.shape == (4, 4)
+        np.testing.assert_allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3), atol=1e-9)
+        np.testing.assert_allclose(-M[:3, :3].T @ M[:3, 3], im["center"], atol=1e-9)
+    assert res.sparse_path.stat().st_size > 0
+    assert json.loads(res.summary_path.read_text())["num_inlier_matches"] > 1000
+
+
+def _smooth_frames(out, n, start=0):
+    h, w = 128, 160
+    yy, xx = np.mgrid[:h, :w]
+    for i in range(n):
+        g = (60 + 0.5 * xx + 0.3 * yy + i).astype(np.uint8)
+        cv2.imwrite(str(out / f"{start + i:05d}.png"), np.dstack([g] * 3))
+
+
+def test_textureless_video_fails_with_an_actionable_message(tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    _smooth_frames(src, 8)
+    calib = tmp_path / "c.yaml"
+    calib.write_text("model: PINHOLE\nwidth: 160\nheight: 128\nfx: 100\nfy: 100\ncx: 79.5\ncy: 63.5\ndist: []\n")
+    frames(FramesConfig(min_motion_px=0, min_sharpness_ratio=0), source=src, intrinsics=calib, out_dir=tmp_path / "frames")
+    with pytest.raises(StageFailed, match=r"\[sfm\].*(textureless|inlier)"):
+        sfm(SfmConfig(), frames_dir=tmp_path / "frames", out_dir=tmp_path / "sfm")
+
+
+def test_dropped_frames_get_reasons_and_the_fraction_is_enforced(phantom_frames, tmp_path):
+    import shutil
+
+    # 16 phantom frames followed by 6 texture-less ones
+    fdir = tmp_path / "frames"
+    shutil.copytree(phantom_frames / "frames", fdir)
+    _smooth_frames(fdir / "images", 6, start=100)
+    for p in sorted((fdir / "images").glob("001*.png")):
+        cv2.imwrite(str(fdir / "masks" / p.name), np.full((128, 160), 255, np.uint8))
+    res = sfm(SfmConfig(min_registered_fraction=0.5), frames_dir=fdir, out_dir=tmp_path / "sfm")
+    assert res.registered == 16 and res.total == 22
+    assert set(res.dropped) == {f"{100 + i:05d}" for i in range(6)}
+    assert all(("features" in r) or ("inlier" in r) for r in res.dropped.values())
+    with pytest.raises(StageFailed, match="registered 16 of 22"):
+        sfm(SfmConfig(min_registered_fraction=0.9), frames_dir=fdir, out_dir=tmp_path / "sfm2")
