@@ -40,7 +40,8 @@ def _parse() -> argparse.Namespace:
     p.add_argument("--triangles", type=int, default=300_000, help="mesh size of the procedural anatomies")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--no-open3d", action="store_true", help="skip the Open3D baseline")
+    p.add_argument("--open3d-trials", type=int, default=None,
+                   help="run the Open3D baseline on the first N trials only (default: all; 0 = none)")
     p.add_argument("--json", type=Path, default=None, help="also write the results (with per-trial rows) here")
     return p.parse_args()
 
@@ -84,15 +85,14 @@ def main() -> int:
     target = Target.from_mesh(tube.vertices, tube.faces, tree)
     cfg = RegisterConfig(threads=args.threads)
 
-    # Open3D target: area-uniform samples with normals not needed (point-to-point with scaling)
-    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
-        o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(tube.vertices), o3d.utility.Vector3iVector(tube.faces.astype(np.int32)))
-        .sample_points_uniformly(200_000, seed=args.seed).points))
-    tgt_pts = np.asarray(tgt.points)
+    # Open3D target: 200k area-uniform samples of the mesh (point-to-point ICP with scaling)
+    tgt_pts = Target.from_mesh(tube.vertices, tube.faces, tree, n_samples=200_000, seed=args.seed + 1).samples
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt_pts))
     tgt_centre = tgt_pts.mean(axis=0)
     tgt_rms = float(np.sqrt(np.mean(np.sum((tgt_pts - tgt_centre) ** 2, axis=1))))
     est = o3d.pipelines.registration.TransformationEstimationPointToPoint(with_scaling=True)
-    crit = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=100)
+    crit = o3d.pipelines.registration.ICPConvergenceCriteria()  # Open3D's defaults (30 iterations)
+    n_o3d = args.trials if args.open3d_trials is None else args.open3d_trials
 
     rows = []
     for trial in range(args.trials):
@@ -116,7 +116,7 @@ def main() -> int:
                      "fine_s": reg.timings["fine"], "failure_reason": reg.failure_reason, "scale": reg.scale,
                      "rms_mm": reg.rms_mm, "inlier_fraction": reg.inlier_fraction},
         }
-        if not args.no_open3d:
+        if trial < n_o3d:
             src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(c))
             cen = c.mean(axis=0)
             s0 = tgt_rms / float(np.sqrt(np.mean(np.sum((c - cen) ** 2, axis=1))))
@@ -138,9 +138,10 @@ def main() -> int:
               flush=True)
 
     def summary(key):
-        e = np.array([r[key]["max_err_mm"] for r in rows])
-        wall = np.array([r[key]["wall_s"] for r in rows])
-        out = {"success_rate": float(np.mean(e <= 0.25)), "wall_median_s": float(np.median(wall)),
+        sel = [r for r in rows if key in r]
+        e = np.array([r[key]["max_err_mm"] for r in sel])
+        wall = np.array([r[key]["wall_s"] for r in sel])
+        out = {"trials": len(sel), "success_rate": float(np.mean(e <= 0.25)), "wall_median_s": float(np.median(wall)),
                "wall_p95_s": float(np.percentile(wall, 95)), "wall_max_s": float(wall.max())}
         if key == "ours":
             flag = np.array([r[key]["success_flag"] for r in rows])
@@ -152,16 +153,16 @@ def main() -> int:
                 fine_max_s=float(np.max([r[key]["fine_s"] for r in rows])),
             )
         else:
-            out["fitness_median"] = float(np.median([r[key]["fitness"] for r in rows]))
-            out["fitness_1_but_failed"] = int(sum(r[key]["fitness"] > 0.99 and r[key]["max_err_mm"] > 0.25 for r in rows))
+            out["fitness_median"] = float(np.median([r[key]["fitness"] for r in sel]))
+            out["fitness_1_but_failed"] = int(sum(r[key]["fitness"] > 0.99 and r[key]["max_err_mm"] > 0.25 for r in sel))
         return out
 
-    keys = ["ours"] + [k for k in rows[0] if k.startswith("open3d_")]
+    keys = ["ours"] + sorted({k for r in rows for k in r if k.startswith("open3d_")})
     results = {k: summary(k) for k in keys}
     print()
     print(f"{args.anatomy}: {len(tube.faces)} triangles, {args.points} points, {args.trials} trials, {args.threads} threads "
           f"(mesh built in {t_mesh:.1f} s)")
-    print(f"{'method':28s} {'success':>8s} {'median s':>9s} {'p95 s':>7s} {'max s':>7s}  notes")
+    print(f"{'method':34s} {'trials':>6s} {'success':>8s} {'median s':>9s} {'p95 s':>7s} {'max s':>7s}  notes")
     for k in keys:
         r = results[k]
         note = (f"failures {r['failures']}, flagged {r['flagged_failures']}, unflagged {r['unflagged_failures']}, "
@@ -169,7 +170,7 @@ def main() -> int:
                 f"CPU median {r['cpu_median_s']:.2f} s") if k == "ours" else \
             f"fitness median {r['fitness_median']:.2f}; fitness ~1 on a failed result: {r['fitness_1_but_failed']}"
         name = "endorecon (auto init)" if k == "ours" else f"Open3D ICP+scale ({k[7:]})"
-        print(f"{name:28s} {100 * r['success_rate']:7.0f}% {r['wall_median_s']:9.2f} {r['wall_p95_s']:7.2f} {r['wall_max_s']:7.2f}  {note}")
+        print(f"{name:34s} {r['trials']:6d} {100 * r['success_rate']:7.0f}% {r['wall_median_s']:9.2f} {r['wall_p95_s']:7.2f} {r['wall_max_s']:7.2f}  {note}")
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
     except OSError:

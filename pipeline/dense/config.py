@@ -72,11 +72,13 @@ class DenseConfig:
     """Voxel of the fused cloud in SfM units (0 = automatic: one working pixel at the median
     depth)."""
 
-    outlier_neighbors: int = 20
+    outlier_neighbors: int = 12
     """Statistical outlier removal: neighbours per point (0 = off)."""
 
     outlier_std_ratio: float = 2.0
-    """Statistical outlier removal: distance threshold in standard deviations."""
+    """Statistical outlier removal: a point whose mean distance to its neighbours exceeds this
+    multiple of the neighbours' own (median) mean distance is removed (relative to the local
+    density, so the sparser far wall of a tube is kept)."""
 
     poisson_depth: int = 8
     """Octree depth of the screened Poisson surface (0 = no surface)."""

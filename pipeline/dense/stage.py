@@ -137,63 +137,92 @@ def torch_depth_and_fuse(cfg: DenseConfig, frames_dir: Path, sfm_dir: Path, timi
 
 
 def colmap_depth_and_fuse(cfg: DenseConfig, frames_dir: Path, sfm_dir: Path, out_dir: Path, timings: dict):
-    """COLMAP PatchMatch stereo + fusion (needs pycolmap built with CUDA).
+    """COLMAP PatchMatch stereo + stereo fusion (needs pycolmap built with CUDA).
 
-    Untested in this project's CI (no GPU); it follows COLMAP's documented workflow:
-    ``undistort_images`` -> ``patch_match_stereo`` -> ``stereo_fusion``.
+    Not exercised in this project's CI (no GPU there); it follows COLMAP's documented workflow
+    ``undistort_images`` -> ``patch_match_stereo`` -> ``stereo_fusion``. Masked pixels are
+    blacked out for PatchMatch and passed to the fusion as masks. COLMAP's fusion silently
+    returns an empty cloud from empty depth maps, so both are counted and an empty result fails.
     """
+    import shutil
+
+    import cv2
     import pycolmap
 
+    from pipeline._o3d import o3d
     from pipeline.dense.mvs import FusedPoints
     from pipeline.dense.views import load_model
 
     if not pycolmap.has_cuda:
         raise ConfigError("dense.backend 'colmap' needs pycolmap built with CUDA; use 'auto' or 'torch'")
     work = out_dir / "colmap_mvs"
+    shutil.rmtree(work, ignore_errors=True)
     t0 = time.perf_counter()
-    pycolmap.undistort_images(str(work), str(sfm_dir / "model"), str(frames_dir / "images"))
-    # COLMAP's PatchMatch reads masks from stereo/masks? No: it uses the images only; apply the
-    # frames masks by blacking out invalid pixels, which PatchMatch then finds no match for.
-    import cv2
-
-    for p in (work / "images").glob("*.png"):
+    pycolmap.undistort_images(work, sfm_dir / "model", frames_dir / "images")
+    fusion_masks = work / "fusion_masks"
+    fusion_masks.mkdir(parents=True, exist_ok=True)
+    for p in sorted((work / "images").glob("*")):
         m = frames_dir / "masks" / p.name
-        if m.is_file():
-            img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-            mk = cv2.imread(str(m), cv2.IMREAD_GRAYSCALE)
-            if img is not None and mk is not None and mk.shape == img.shape[:2]:
-                img[mk < 128] = 0
-                cv2.imwrite(str(p), img)
+        mk = cv2.imread(str(m), cv2.IMREAD_GRAYSCALE) if m.is_file() else None
+        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if mk is not None and img is not None and mk.shape == img.shape[:2]:
+            img[mk < 128] = 0
+            cv2.imwrite(str(p), img)
+            cv2.imwrite(str(fusion_masks / f"{p.name}.png"), mk)
     pm = pycolmap.PatchMatchOptions()
-    pm.max_image_size = cfg.max_image_size_px * 2
+    pm.max_image_size = max(cfg.max_image_size_px, 0) or -1
     pm.geom_consistency = True
     pm.filter = True
-    pycolmap.patch_match_stereo(str(work), options=pm)
+    pm.filter_min_ncc = cfg.min_ncc * 0.2  # COLMAP's NCC filter is on its own (bilateral) score
+    pm.filter_min_num_consistent = cfg.min_consistent_views
+    pycolmap.patch_match_stereo(work, options=pm)
     timings["depth_s"] = time.perf_counter() - t0
+    depth_maps = sorted((work / "stereo" / "depth_maps").glob("*.geometric.bin"))
+    if not depth_maps:
+        raise StageFailed("dense", f"COLMAP PatchMatch wrote no geometric depth maps in {work / 'stereo' / 'depth_maps'}")
     t0 = time.perf_counter()
     fo = pycolmap.StereoFusionOptions()
     fo.min_num_pixels = cfg.min_consistent_views + 1
     fo.max_reproj_error = cfg.max_reproj_error_px * 2
+    fo.max_depth_error = cfg.max_rel_depth_diff
+    fo.mask_path = str(fusion_masks)
     fused_ply = work / "fused.ply"
-    rec = pycolmap.stereo_fusion(str(fused_ply), str(work), options=fo)
+    pycolmap.stereo_fusion(fused_ply, work, input_type="geometric", options=fo, output_type="PLY")
     timings["fusion_s"] = time.perf_counter() - t0
-    from pipeline._o3d import o3d
-
     pcd = o3d.io.read_point_cloud(str(fused_ply)) if fused_ply.is_file() else o3d.geometry.PointCloud()
     n = len(pcd.points)
     if n == 0:
         # COLMAP's fusion silently writes an empty cloud when the depth maps are empty
         raise StageFailed(
             "dense",
-            f"COLMAP stereo fusion returned 0 points from {work / 'stereo' / 'depth_maps'}; the depth maps are "
-            "empty (textureless frames, wrong poses or masks); try dense.backend=torch",
+            f"COLMAP stereo fusion returned 0 points from {len(depth_maps)} depth maps in {work / 'stereo'}; "
+            "they are empty (textureless frames, wrong poses or masks); try dense.backend=torch",
         )
     xyz = np.asarray(pcd.points)
     rgb = (np.asarray(pcd.colors) * 255).astype(np.uint8) if pcd.has_colors() else np.full((n, 3), 128, np.uint8)
     nrm = np.asarray(pcd.normals) if pcd.has_normals() else np.zeros((n, 3))
     model = load_model(sfm_dir / "model", frames_dir, cfg.max_image_size_px)
     fused = FusedPoints(xyz, rgb, nrm, np.full(n, cfg.min_consistent_views + 1, np.int32), np.zeros(n))
-    return fused, model, {"num_depth_pixels": n, "median_depth": None, "fx_work": float(model.views[0].K[0, 0])}
+    from scipy.spatial import cKDTree
+
+    dcam, _ = cKDTree(np.array([v.center for v in model.views])).query(xyz)
+    return fused, model, {"num_depth_pixels": n, "median_depth": float(np.median(dcam)), "fx_work": float(model.views[0].K[0, 0])}
+
+
+def local_outliers_keep(xyz: np.ndarray, k: int, ratio: float, workers: int = 1) -> np.ndarray:
+    """Statistical outliers relative to the local density: bool (N,) of the points to keep.
+
+    A point is an outlier when the mean distance to its ``k`` nearest neighbours exceeds
+    ``ratio`` x the median of that mean distance over those neighbours. Unlike a global mean +
+    std threshold (Open3D's ``remove_statistical_outlier``), this keeps the sparser but valid
+    far surface of a tube, whose point spacing grows with depth.
+    """
+    from scipy.spatial import cKDTree
+
+    dist, idx = cKDTree(xyz).query(xyz, k=k + 1, workers=max(1, workers))
+    mean_d = dist[:, 1:].mean(1)
+    local = np.median(mean_d[idx[:, 1:]], axis=1)
+    return mean_d <= ratio * local
 
 
 def clean_cloud(fused, model, cfg: DenseConfig, stats: dict):
@@ -208,15 +237,14 @@ def clean_cloud(fused, model, cfg: DenseConfig, stats: dict):
         pcd.normals = o3d.utility.Vector3dVector(fused.normals)
     voxel = cfg.voxel_size
     if voxel <= 0:
-        md = stats.get("median_depth")
-        if md is None:
-            d = np.linalg.norm(fused.xyz - fused.xyz.mean(0), axis=1)
-            md = float(np.median(d))
-        voxel = md / stats["fx_work"]
+        voxel = stats["median_depth"] / stats["fx_work"]
     stats["voxel_size"] = float(voxel)
     pcd = pcd.voxel_down_sample(voxel)
     if cfg.outlier_neighbors > 0 and len(pcd.points) > cfg.outlier_neighbors * 2:
-        pcd, _ = pcd.remove_statistical_outlier(cfg.outlier_neighbors, cfg.outlier_std_ratio)
+        n0 = len(pcd.points)
+        keep = local_outliers_keep(np.asarray(pcd.points), cfg.outlier_neighbors, cfg.outlier_std_ratio, cfg.num_threads)
+        pcd = pcd.select_by_index(np.nonzero(keep)[0])
+        stats["outliers_removed"] = int(n0 - len(pcd.points))
     if not pcd.has_normals() or len(pcd.normals) != len(pcd.points):
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
     nrm = np.asarray(pcd.normals)

@@ -175,7 +175,7 @@ def _branch_centerline(rng: np.random.Generator, cfg: AirwayConfig, start: np.nd
 
 
 def _radius_profile(rng: np.random.Generator, cfg: AirwayConfig, u: np.ndarray, r0: float, r1: float) -> np.ndarray:
-    """Tapering radius r0 -> r1 with smooth low-frequency variation and optional cartilage rings."""
+    """Tapering radius r0 -> r1 with smooth low-frequency variation (relative ``radius_variation``)."""
     r = r0 + (r1 - r0) * u
     var = np.zeros_like(u)
     for k in range(1, 4):
@@ -541,7 +541,6 @@ def compute_centerline(verts: np.ndarray, faces: np.ndarray, *, step_mm: float =
                 q = np.average(c[keep], axis=0, weights=w[keep])
                 new[i] = q - ti * ((q - p) @ ti)  # move within the section plane only
         curve = _smooth_path(new, 3.0)
-    # trim the ends where the section is incomplete: keep points whose projection is inside the mesh extent
     if start_near is not None and np.linalg.norm(curve[-1] - start_near) < np.linalg.norm(curve[0] - start_near):
         curve = curve[::-1]
     return _resample_polyline(curve, step_mm)

@@ -31,7 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=None, help="number of frames (phantom.endoscope.frames)")
     p.add_argument("--size", type=_size, default=None, metavar="WxH", help="image size, e.g. 320x256")
     p.add_argument("--seed", type=int, default=None, help="random seed (phantom.seed)")
-    p.add_argument("--fisheye", action="store_true", help="OpenCV fisheye camera instead of pinhole")
+    p.add_argument("--fisheye", action="store_true",
+                   help="OpenCV fisheye camera (k1..k4) instead of pinhole; widen it with --set phantom.endoscope.fov_deg=140")
     p.add_argument("--bifurcation", action="store_true", help="procedural airway with one bifurcation")
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +15,7 @@ from pipeline.camera import Intrinsics, load_intrinsics, save_intrinsics
 from pipeline.errors import InputError
 from pipeline.io_utils import atomic_dir, atomic_path, read_json, save_npz, write_json
 from pipeline.log import get_logger, progress
-from pipeline.phantom.anatomy import Airway, load_airway_mesh, make_airway
+from pipeline.phantom.anatomy import load_airway_mesh, make_airway
 from pipeline.phantom.config import PhantomConfig
 from pipeline.phantom.render import Renderer, camera_path, make_intrinsics
 from pipeline.phantom.texture import MucosaTexture
@@ -101,14 +100,15 @@ def run(cfg: PhantomConfig, *, out_dir: Path, mesh: list[Path] | None = None, me
     depth = np.zeros((ecfg.frames, h, w), np.float32)
     valid = np.zeros((ecfg.frames, h, w), bool)
     exposures = []
-    t_render = 0.0
+    t_render = cpu_render = 0.0
     writer = _VideoWriter(out_dir / "video.mp4", w, h, ecfg.fps) if cfg.write_video else None
     try:
         with atomic_dir(out_dir / "frames") as fdir:
             for i, T in enumerate(progress(poses, total=len(poses), desc="rendering phantom")):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 fr = renderer.render(T)
                 t_render += time.perf_counter() - t0
+                cpu_render += time.process_time() - c0
                 depth[i], valid[i] = fr.depth_mm, fr.valid
                 exposures.append(fr.exposure)
                 cv2.imwrite(str(fdir / names[i]), cv2.cvtColor(fr.image, cv2.COLOR_RGB2BGR))
@@ -154,6 +154,7 @@ def run(cfg: PhantomConfig, *, out_dir: Path, mesh: list[Path] | None = None, me
         "seed": cfg.seed,
         "config": dataclasses.asdict(cfg),
         "mesh": [str(m) for m in mesh] if mesh else None,
+        "mesh_resolved": [str(Path(m).resolve()) for m in mesh] if mesh else None,
         "mesh_units": mesh_units if mesh else "mm",
         "anatomy": {"source": airway.source, "n_vertices": len(airway.vertices_mm), "n_triangles": len(airway.faces),
                     "centerline_length_mm": airway.centerline_length_mm,
@@ -165,6 +166,7 @@ def run(cfg: PhantomConfig, *, out_dir: Path, mesh: list[Path] | None = None, me
         "valid_fraction_mean": float(valid.mean()),
         "exposure": [float(e) for e in exposures],
         "render_fps": render_fps,
+        "render_cpu_s_per_frame": cpu_render / ecfg.frames,
         "ct": ct_info,
         "seconds": round(time.perf_counter() - t_start, 2),
     }
@@ -177,21 +179,28 @@ def run(cfg: PhantomConfig, *, out_dir: Path, mesh: list[Path] | None = None, me
 
 
 class _VideoWriter:
-    """H.264 MP4 through imageio-ffmpeg, written under a temporary name and renamed on success."""
+    """H.264 MP4 through imageio-ffmpeg, written under a temporary name and renamed on success.
+
+    H.264 with 4:2:0 chroma needs even sizes: an odd width or height gets one black column/row
+    (right/bottom) in the video only; ``frames/`` and the ground truth keep the exact size.
+    """
 
     def __init__(self, path: Path, width: int, height: int, fps: float):
         import imageio_ffmpeg
 
+        self._pad = (height % 2, width % 2)
         self._ctx = atomic_path(path)
         self._tmp = self._ctx.__enter__()
         self._gen = imageio_ffmpeg.write_frames(
-            str(self._tmp), (width, height), fps=fps, codec="libx264", pix_fmt_in="rgb24", pix_fmt_out="yuv420p",
+            str(self._tmp), (width + self._pad[1], height + self._pad[0]), fps=fps, codec="libx264", pix_fmt_in="rgb24", pix_fmt_out="yuv420p",
             quality=None, output_params=["-crf", "16", "-preset", "veryfast"], macro_block_size=1,
             ffmpeg_log_level="error",
         )
         self._gen.send(None)
 
     def add(self, rgb: np.ndarray) -> None:
+        if any(self._pad):
+            rgb = np.pad(rgb, ((0, self._pad[0]), (0, self._pad[1]), (0, 0)))
         self._gen.send(np.ascontiguousarray(rgb))
 
     def close(self) -> None:

@@ -198,7 +198,7 @@ def register_points(
                 break
         refined = []
         for T in picked:
-            out = run_icp(P_ref, target, T, refine_opts)
+            out = run_icp(P_ref, target, T, refine_opts)  # distinct poses: no shared hints
             s_o = np.cbrt(np.linalg.det(out.T[:3, :3]))
             refined.append((out.trimmed_rms_mm / s_o, out))
         refined.sort(key=lambda r: r[0])
@@ -213,10 +213,13 @@ def register_points(
         timings["refine"] = time.perf_counter() - t0
     else:
         t0 = time.perf_counter()
-        out = run_icp(P_ref, target, np.asarray(T_init, dtype=np.float64), refine_opts)
-        history += out.history
-        T_start = out.T
+        best = run_icp(P_ref, target, np.asarray(T_init, dtype=np.float64), refine_opts)
+        history += best.history
+        T_start = best.T
         timings["refine"] = time.perf_counter() - t0
+    # warm starts across stages: each point keeps the face it last matched (-1 = none yet)
+    hints_all = np.full(len(P), -1, dtype=np.int64)
+    hints_all[idx_ref] = best.matches.faces
 
     # fine stage: robust threshold, warm-started closest points, then full resolution
     t0 = time.perf_counter()
@@ -233,13 +236,14 @@ def register_points(
         stage="fine",
     )
     idx_f = _subsample(len(P), cfg.fine_points, rng)
-    fine = run_icp(P[idx_f], target, T_start, fine_opts)
+    fine = run_icp(P[idx_f], target, T_start, fine_opts, hints=hints_all[idx_f])
+    hints_all[idx_f] = fine.matches.faces
     history += fine.history
     iterations = fine.iterations
     converged, reason = fine.converged, fine.reason
     if len(idx_f) < len(P) and cfg.full_iterations > 0:
         full_opts = IcpOptions(**{**fine_opts.__dict__, "iterations": cfg.full_iterations, "stage": "full"})
-        full = run_icp(P, target, fine.T, full_opts)
+        full = run_icp(P, target, fine.T, full_opts, hints=hints_all)
         history += full.history
         iterations += full.iterations
         if full.converged or full.iterations == cfg.full_iterations:

@@ -257,6 +257,7 @@ struct AabbNode {
   int32_t first;   // leaf: first slot
   int32_t count;   // leaf: number of slots
   inline double dist2(const double* p) const {
+    SPATIAL_COUNT(g_box_tests);
     double s = 0.0;
     for (int i = 0; i < 3; ++i) {
       const double e = std::max(std::max(lo[i] - p[i], p[i] - hi[i]), 0.0);
@@ -653,10 +654,14 @@ class CovarianceTree : public IndexImpl<CovarianceTree<Things>, Things> {
       for (int i = 0; i < 3; ++i) recs_[3 * j + i] = in.verts[3 * j + i] - g_[i];
     perm_.resize(in.n);
     std::iota(perm_.begin(), perm_.end(), int64_t(0));
+    keys_.resize(in.n);
+    double m[9];
+    moments_of(0, in.n, m);
     nodes_.resize(1);
-    depth_ = build(nodes_, 0, 0, in.n, 0, parallel_levels(opt.threads));
+    depth_ = build(nodes_, 0, 0, in.n, 0, parallel_levels(opt.threads), m);
     nodes_.shrink_to_fit();
     std::vector<double>().swap(recs_);
+    std::vector<double>().swap(keys_);
     things_.build(in, perm_);
     std::vector<int64_t>().swap(perm_);
     link_binary(nodes_, in.n, parent_, leaf_of_);
@@ -688,18 +693,22 @@ class CovarianceTree : public IndexImpl<CovarianceTree<Things>, Things> {
     for (int k = 0; k < 3 * K_; ++k) std::swap(x[k], y[k]);
   }
 
-  // Fills `nd` for things [lo, hi); returns whether it is a leaf. origin: node centroid
-  // (relative to g), R rows: principal axes.
-  bool make(ObbNode& nd, int64_t lo, int64_t hi, double* origin) {
-    double m[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
-    const double* r = rec(lo);
+  std::vector<double> keys_;  // local x of the sort point of each thing, in the order of perm_
+
+  static void add_moments(double* m, const double* r) {
+    m[0] += r[0]; m[1] += r[1]; m[2] += r[2];
+    m[3] += r[0] * r[0]; m[4] += r[0] * r[1]; m[5] += r[0] * r[2];
+    m[6] += r[1] * r[1]; m[7] += r[1] * r[2]; m[8] += r[2] * r[2];
+  }
+
+  // Fills `nd` for things [lo, hi) and returns whether it is a leaf. `m`: the moments (sum,
+  // sum of outer products of the vertices relative to g) of the range. For an inner node the
+  // same pass stores the split keys (local x of each sort point, the centroid of the thing's
+  // vertices) and the moments of the two sides of the sign split (mneg: key < 0).
+  bool make(ObbNode& nd, int64_t lo, int64_t hi, const double* m, double* mneg, double* mpos) {
     const int64_t nv = (hi - lo) * K_;
-    for (int64_t j = 0; j < nv; ++j, r += 3) {
-      m[0] += r[0]; m[1] += r[1]; m[2] += r[2];
-      m[3] += r[0] * r[0]; m[4] += r[0] * r[1]; m[5] += r[0] * r[2];
-      m[6] += r[1] * r[1]; m[7] += r[1] * r[2]; m[8] += r[2] * r[2];
-    }
     const double npts = static_cast<double>(nv);
+    double origin[3];
     for (int i = 0; i < 3; ++i) origin[i] = m[i] / npts;
     double C[3][3];
     const int idx[3][3] = {{3, 4, 5}, {4, 6, 7}, {5, 7, 8}};
@@ -709,18 +718,32 @@ class CovarianceTree : public IndexImpl<CovarianceTree<Things>, Things> {
     symmetric_eigen3(C, vecs, vals);
     for (int a = 0; a < 3; ++a)
       for (int b = 0; b < 3; ++b) nd.R[3 * a + b] = vecs[a][b];
-    // Oriented box over all vertices in the node frame.
-    double blo[3] = {INFINITY, INFINITY, INFINITY}, bhi[3] = {-INFINITY, -INFINITY, -INFINITY};
-    r = rec(lo);
     const double* R = nd.R;
-    for (int64_t j = 0; j < nv; ++j, r += 3) {
-      const double d0 = r[0] - origin[0], d1 = r[1] - origin[1], d2 = r[2] - origin[2];
-      const double l0 = R[0] * d0 + R[1] * d1 + R[2] * d2;
-      const double l1 = R[3] * d0 + R[4] * d1 + R[5] * d2;
-      const double l2 = R[6] * d0 + R[7] * d1 + R[8] * d2;
-      blo[0] = std::min(blo[0], l0); bhi[0] = std::max(bhi[0], l0);
-      blo[1] = std::min(blo[1], l1); bhi[1] = std::max(bhi[1], l1);
-      blo[2] = std::min(blo[2], l2); bhi[2] = std::max(bhi[2], l2);
+    const bool may_split = (hi - lo) > opt_.leaf_size;
+    for (int k = 0; k < 9; ++k) mneg[k] = mpos[k] = 0.0;
+    // Oriented box over all vertices in the node frame (+ keys and side moments).
+    double blo[3] = {INFINITY, INFINITY, INFINITY}, bhi[3] = {-INFINITY, -INFINITY, -INFINITY};
+    const double inv_k = 1.0 / K_;
+    for (int64_t t = lo; t < hi; ++t) {
+      const double* r = rec(t);
+      double kx = 0.0;
+      for (int k = 0; k < K_; ++k, r += 3) {
+        const double d0 = r[0] - origin[0], d1 = r[1] - origin[1], d2 = r[2] - origin[2];
+        const double l0 = R[0] * d0 + R[1] * d1 + R[2] * d2;
+        const double l1 = R[3] * d0 + R[4] * d1 + R[5] * d2;
+        const double l2 = R[6] * d0 + R[7] * d1 + R[8] * d2;
+        blo[0] = std::min(blo[0], l0); bhi[0] = std::max(bhi[0], l0);
+        blo[1] = std::min(blo[1], l1); bhi[1] = std::max(bhi[1], l1);
+        blo[2] = std::min(blo[2], l2); bhi[2] = std::max(bhi[2], l2);
+        kx += l0;
+      }
+      if (may_split) {
+        kx *= inv_k;  // local x of the centroid (the frame is affine)
+        keys_[t] = kx;
+        double* side = kx < 0.0 ? mneg : mpos;
+        r = rec(t);
+        for (int k = 0; k < K_; ++k, r += 3) add_moments(side, r);
+      }
     }
     double mid[3], diag2 = 0.0;
     for (int a = 0; a < 3; ++a) {
@@ -735,70 +758,82 @@ class CovarianceTree : public IndexImpl<CovarianceTree<Things>, Things> {
     for (int i = 0; i < 3; ++i)
       nd.c[i] = g_[i] + origin[i] + R[i] * mid[0] + R[3 + i] * mid[1] + R[6 + i] * mid[2];
     nd.pad = 0;
-    return is_leaf(hi - lo, std::sqrt(diag2), opt_);
+    return !may_split || is_leaf(hi - lo, std::sqrt(diag2), opt_);
   }
 
-  double local_x(const ObbNode& nd, const double* origin, int64_t j) {
-    const double* r = rec(j);
-    double s[3] = {0, 0, 0};
-    for (int k = 0; k < K_; ++k)
-      for (int i = 0; i < 3; ++i) s[i] += r[3 * k + i];
-    const double inv = 1.0 / K_;
-    return nd.R[0] * (s[0] * inv - origin[0]) + nd.R[1] * (s[1] * inv - origin[1]) +
-           nd.R[2] * (s[2] * inv - origin[2]);
+  void moments_of(int64_t lo, int64_t hi, double* m) {
+    for (int k = 0; k < 9; ++k) m[k] = 0.0;
+    const double* r = rec(lo);
+    for (int64_t j = 0; j < (hi - lo) * K_; ++j, r += 3) add_moments(m, r);
   }
 
-  // Split by the sign of the local x of the sort points (centroids); a balanced median split
-  // when one side would be empty or the tree is too deep.
-  int64_t partition(const ObbNode& nd, const double* origin, int64_t lo, int64_t hi, int depth) {
+  void swap_all(int64_t a, int64_t b) {
+    swap_things(a, b);
+    std::swap(keys_[a], keys_[b]);
+  }
+
+  // Split by the sign of the keys (local x of the sort points); a balanced median split when
+  // one side would be empty or the tree is too deep (then `sign_split` is false).
+  int64_t partition(int64_t lo, int64_t hi, int depth, bool& sign_split) {
+    sign_split = false;
     if (depth < MAX_SPLIT_DEPTH) {
       int64_t i = lo, j = hi - 1;
       for (;;) {
-        while (i <= j && local_x(nd, origin, i) < 0.0) ++i;
-        while (i <= j && !(local_x(nd, origin, j) < 0.0)) --j;
+        while (i <= j && keys_[i] < 0.0) ++i;
+        while (i <= j && !(keys_[j] < 0.0)) --j;
         if (i >= j) break;
-        swap_things(i, j);
+        swap_all(i, j);
         ++i;
         --j;
       }
-      if (i > lo && i < hi) return i;
+      if (i > lo && i < hi) {
+        sign_split = true;
+        return i;
+      }
     }
     const int64_t n = hi - lo, mid = n / 2;
     std::vector<std::pair<double, int64_t>> key(n);
-    for (int64_t j = 0; j < n; ++j) key[j] = {local_x(nd, origin, lo + j), lo + j};
+    for (int64_t j = 0; j < n; ++j) key[j] = {keys_[lo + j], lo + j};
     std::nth_element(key.begin(), key.begin() + mid, key.end());
     std::vector<int64_t> p2(n);
     std::vector<double> r2(static_cast<size_t>(n) * K_ * 3);
     for (int64_t j = 0; j < n; ++j) {
       p2[j] = perm_[key[j].second];
-      std::copy(rec(key[j].second), rec(key[j].second) + 3 * K_, &r2[static_cast<size_t>(j) * K_ * 3]);
+      std::copy(rec(key[j].second), rec(key[j].second) + 3 * K_,
+                &r2[static_cast<size_t>(j) * K_ * 3]);
     }
     std::copy(p2.begin(), p2.end(), perm_.begin() + lo);
     std::copy(r2.begin(), r2.end(), rec(lo));
     return lo + mid;
   }
 
-  // Builds things [lo, hi) into out[idx]; the first `par_levels` levels run their right
-  // subtree on a second thread into a separate array, spliced afterwards. Returns the depth.
+  // Builds things [lo, hi) (moments m) into out[idx]; the first `par_levels` levels run their
+  // right subtree on a second thread into a separate array, spliced afterwards. Returns the
+  // depth of the subtree.
   int build(std::vector<ObbNode>& out, int32_t idx, int64_t lo, int64_t hi, int depth,
-            int par_levels) {
+            int par_levels, const double* m) {
     ObbNode node;
-    double origin[3];
-    const bool leaf = make(node, lo, hi, origin);
+    double mneg[9], mpos[9];
+    const bool leaf = make(node, lo, hi, m, mneg, mpos);
     node.child = -1;
     node.first = static_cast<int32_t>(lo);
     node.count = static_cast<int32_t>(hi - lo);
     out[idx] = node;
     if (leaf) return depth;
-    const int64_t mid = partition(node, origin, lo, hi, depth);
+    bool sign_split;
+    const int64_t mid = partition(lo, hi, depth, sign_split);
+    if (!sign_split) {
+      moments_of(lo, mid, mneg);
+      moments_of(mid, hi, mpos);
+    }
     const int32_t child = static_cast<int32_t>(out.size());
     out.resize(out.size() + 2);
     out[idx].child = child;
     if (par_levels > 0 && hi - lo > 20000) {
       std::vector<ObbNode> right(1);
       int dr = 0;
-      std::thread t([&]() { dr = build(right, 0, mid, hi, depth + 1, par_levels - 1); });
-      const int dl = build(out, child, lo, mid, depth + 1, par_levels - 1);
+      std::thread t([&]() { dr = build(right, 0, mid, hi, depth + 1, par_levels - 1, mpos); });
+      const int dl = build(out, child, lo, mid, depth + 1, par_levels - 1, mneg);
       t.join();
       const int32_t base = static_cast<int32_t>(out.size());
       out.resize(out.size() + right.size() - 1);
@@ -810,8 +845,8 @@ class CovarianceTree : public IndexImpl<CovarianceTree<Things>, Things> {
       }
       return std::max(dl, dr);
     }
-    const int dl = build(out, child, lo, mid, depth + 1, par_levels);
-    const int dr = build(out, child + 1, mid, hi, depth + 1, par_levels);
+    const int dl = build(out, child, lo, mid, depth + 1, par_levels, mneg);
+    const int dr = build(out, child + 1, mid, hi, depth + 1, par_levels, mpos);
     return std::max(dl, dr);
   }
 };

@@ -86,3 +86,24 @@ def test_fusion_keeps_consistent_points_on_the_surface_and_drops_the_rest(plane_
     # demanding agreement of all three others rejects everything (view 3 disagrees)
     none = fuse(model, dt, nb, min_consistent=3, max_reproj_px=1.0, max_rel_depth=0.01, device=CPU)
     assert len(none.xyz) == 0
+
+
+def test_config_errors_name_the_key(tmp_path):
+    import pycolmap
+    import pytest
+
+    from pipeline.dense import DenseConfig, run
+    from pipeline.dense.stage import resolve
+    from pipeline.errors import ConfigError, InputError
+
+    with pytest.raises(ConfigError, match="dense.preset"):
+        resolve(DenseConfig(preset="ultra"))
+    with pytest.raises(ConfigError, match="dense.backend"):
+        resolve(DenseConfig(backend="magic"))
+    assert resolve(DenseConfig(preset="fast")).max_image_size_px < DenseConfig().max_image_size_px
+    with pytest.raises(InputError, match="sfm stage"):
+        run(DenseConfig(), frames_dir=tmp_path, sfm_dir=tmp_path, out_dir=tmp_path / "d")
+    if not pycolmap.has_cuda:
+        (tmp_path / "model").mkdir()
+        with pytest.raises(ConfigError, match="CUDA"):
+            run(DenseConfig(backend="colmap"), frames_dir=tmp_path, sfm_dir=tmp_path, out_dir=tmp_path / "d")

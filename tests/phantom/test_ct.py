@@ -7,7 +7,6 @@ import json
 import numpy as np
 import pytest
 import SimpleITK as sitk
-import trimesh
 from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
 
@@ -109,5 +108,17 @@ def test_ct_iso_surface_is_the_wall_real_airway(tmp_path):
     cfg = small_config()
     cfg.endoscope.frames = 2
     cfg.write_video = False
+    cfg.ct.body_thickness_mm, cfg.ct.air_margin_mm = 5.0, 2.0  # a thinner body halves the volume
     run(cfg, out_dir=tmp_path / "real", mesh=real_airway_paths(), mesh_units="cm")
     _check_iso_surface(tmp_path / "real")
+
+
+def test_ct_deterministic_for_a_seed(tiny_phantom, small_airway):
+    from pipeline.phantom.ct_volume import make_ct
+
+    from .conftest import small_config
+
+    cfg = small_config()
+    vol = make_ct(small_airway, cfg.ct, cfg.seed)
+    saved = sitk.GetArrayFromImage(sitk.ReadImage(str(tiny_phantom / "ct.nii.gz")))
+    assert np.array_equal(vol.hu, saved)

@@ -6,7 +6,6 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.phantom.anatomy import _Closest
 from pipeline.phantom.render import Renderer, camera_path, fov_mask, make_intrinsics
 from pipeline.phantom.texture import MucosaTexture
 

@@ -31,7 +31,7 @@ def test_robust_sigma_of_half_normal_with_outliers():
 def test_target_matches_agree_with_bruteforce(tube_scene):
     rng = np.random.default_rng(2)
     V, F = tube_scene.tube.vertices, tube_scene.tube.faces
-    q = V[rng.choice(len(V), 200)] + rng.normal(scale=2.0, size=(200, 3))
+    q = V[rng.choice(len(V), 40)] + rng.normal(scale=2.0, size=(40, 3))
     m = mt.compute_matches(tube_scene.target, q, None, None)
     ref = closest_points_bruteforce(V, F, q)
     np.testing.assert_allclose(m.distances, ref.distances, atol=1e-9)

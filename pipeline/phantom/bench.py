@@ -1,0 +1,59 @@
+"""Rendering benchmark: ``python -m pipeline.phantom.bench [--frames 60 --size 320x256 --repeats 3]``.
+
+Prints one JSON line: median wall-clock frames/s and CPU seconds per frame (all threads) of
+:class:`~pipeline.phantom.render.Renderer` on the default procedural airway, after a warm-up,
+with the versions and thread count. On a shared machine the CPU time per frame is the steadier
+figure (a frame costs that much of two dedicated cores at most).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+
+
+def main(argv: list[str] | None = None) -> int:
+    import numpy as np
+
+    from pipeline._o3d import o3d
+    from pipeline.phantom.anatomy import make_airway
+    from pipeline.phantom.config import PhantomConfig
+    from pipeline.phantom.render import Renderer, camera_path, make_intrinsics
+    from pipeline.phantom.texture import MucosaTexture
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--size", default="320x256")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    cfg = PhantomConfig(seed=args.seed)
+    cfg.endoscope.width, cfg.endoscope.height = (int(v) for v in args.size.split("x"))
+    airway = make_airway(cfg.airway, cfg.seed)
+    intr = make_intrinsics(cfg.endoscope)
+    poses = camera_path(airway, cfg.path, args.frames, cfg.seed)
+    r = Renderer(airway, intr, cfg.endoscope, MucosaTexture(cfg.texture, cfg.seed), cfg.seed)
+    r.render(poses[0])  # warm-up
+    fps, cpu = [], []
+    for _ in range(args.repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        for T in poses:
+            r.render(T)
+        fps.append(len(poses) / (time.perf_counter() - t0))
+        cpu.append((time.process_time() - c0) / len(poses))
+    print(json.dumps({
+        "bench": "phantom_render", "size": args.size, "frames": args.frames, "triangles": int(len(airway.faces)),
+        "fps_median": round(statistics.median(fps), 2), "fps_all": [round(f, 2) for f in fps],
+        "cpu_s_per_frame_median": round(statistics.median(cpu), 4),
+        "cpus": os.cpu_count(), "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "numpy": np.__version__, "open3d": o3d.__version__, "python": platform.python_version(),
+    }))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
