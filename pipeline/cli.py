@@ -92,6 +92,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("endorecon: interrupted; run the same command again to resume from the last finished stage", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into `head` and closed: not an error
+        sys.stderr.close()
+        return 0
     except MemoryError:
         print("endorecon: error: out of memory; lower frames.max_frames or dense resolution with --set", file=sys.stderr)
         return 1

@@ -34,6 +34,10 @@ class FramesConfig:
     phantom names its frames the same way);
     frames read from a folder keep their file stem."""
 
+    undistort_keep_fov: bool = True
+    """When undistorting, lower the focal length so that the whole field of view stays in the
+    frame (a fisheye's periphery would be cut off at the original focal length)."""
+
     detect_fov: bool = True
     """Detect the circular field of view (dark border) when no mask image is given."""
 

@@ -273,22 +273,54 @@ def output_size(width: int, height: int, max_size_px: int) -> tuple[int, int]:
 
 
 class Undistorter:
-    """Undistort and resize frames of one calibrated camera into a PINHOLE camera."""
+    """Undistort and resize frames of one calibrated camera into a PINHOLE camera.
 
-    def __init__(self, intr: Intrinsics, out_w: int, out_h: int):
+    Without distortion the output camera is the input one scaled. With distortion the output
+    keeps the principal point and, when ``keep_fov``, lowers the focal length just enough for the
+    whole valid region (``valid``, default the whole image) to fit in the output frame: a wide
+    fisheye would otherwise lose its periphery. It never raises the focal length.
+    """
+
+    def __init__(self, intr: Intrinsics, out_w: int, out_h: int, valid: np.ndarray | None = None, keep_fov: bool = True):
         self.src = intr
-        self.out = Intrinsics("PINHOLE", intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy).scaled(out_w, out_h)
+        base = Intrinsics("PINHOLE", intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy).scaled(out_w, out_h)
+        self.out = base
         self.maps = None
-        if intr.is_distorted:
-            K = intr.K
-            Knew = self.out.K
-            if intr.model == "OPENCV_FISHEYE":
-                D = np.array(intr.dist[:4], np.float64)
-                m1, m2 = cv2.fisheye.initUndistortRectifyMap(K, D, np.eye(3), Knew, (out_w, out_h), cv2.CV_32FC1)
+        if not intr.is_distorted:
+            return
+        K = intr.K
+        fisheye = intr.model == "OPENCV_FISHEYE"
+        D = np.array(intr.dist[:4] if fisheye else intr.dist, np.float64)
+        if keep_fov:
+            if valid is None or not valid.any():
+                valid = np.ones((intr.height, intr.width), bool)
+            contours, _ = cv2.findContours(valid.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            pts = np.concatenate(contours).reshape(-1, 1, 2).astype(np.float64)
+            if fisheye:
+                xn = cv2.fisheye.undistortPoints(pts, K, D).reshape(-1, 2)
             else:
-                D = np.array(intr.dist, np.float64)
-                m1, m2 = cv2.initUndistortRectifyMap(K, D, np.eye(3), Knew, (out_w, out_h), cv2.CV_32FC1)
-            self.maps = (m1, m2)
+                xn = cv2.undistortPoints(pts, K, D).reshape(-1, 2)
+            xn = xn[np.all(np.isfinite(xn), 1) & (np.abs(xn).max(1) < 3.0)]  # ignore > ~143 deg
+            if len(xn):
+                # output pixel = f' * x_n + c (OpenCV convention: pixels 0 .. W-1)
+                c = base.K[:2, 2]
+                f = (base.fx, base.fy)
+                scales = [1.0]
+                for axis, size in ((0, out_w), (1, out_h)):
+                    lo, hi = xn[:, axis].min(), xn[:, axis].max()
+                    if hi > 1e-9:
+                        scales.append((size - 0.5 - c[axis]) / (hi * f[axis]))
+                    if lo < -1e-9:
+                        scales.append((-0.5 - c[axis]) / (lo * f[axis]))
+                s = min(scales)
+                if s < 1.0:
+                    self.out = Intrinsics("PINHOLE", out_w, out_h, base.fx * s, base.fy * s, base.cx, base.cy)
+        Knew = self.out.K
+        if fisheye:
+            m1, m2 = cv2.fisheye.initUndistortRectifyMap(K, D, np.eye(3), Knew, (out_w, out_h), cv2.CV_32FC1)
+        else:
+            m1, m2 = cv2.initUndistortRectifyMap(K, D, np.eye(3), Knew, (out_w, out_h), cv2.CV_32FC1)
+        self.maps = (m1, m2)
 
     def image(self, bgr: np.ndarray) -> np.ndarray:
         if self.maps is not None:
@@ -400,7 +432,6 @@ def run(cfg: FramesConfig, *, source: Path, intrinsics: Path, out_dir: Path, mas
         log.info("scaling intrinsics from %dx%d to the frame size %dx%d", intr.width, intr.height, width, height)
         intr = intr.scaled(width, height)
     out_w, out_h = output_size(width, height, cfg.max_size_px)
-    und = Undistorter(intr, out_w, out_h)
 
     # field of view
     if fixed_mask_src is not None:
@@ -416,6 +447,7 @@ def run(cfg: FramesConfig, *, source: Path, intrinsics: Path, out_dir: Path, mas
     else:
         fov_src = np.ones((height, width), bool)
         fov_how = "whole image"
+    und = Undistorter(intr, out_w, out_h, valid=fov_src, keep_fov=cfg.undistort_keep_fov)
     fov = und.mask(fov_src)
     if cfg.fov_erode_px > 0:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.fov_erode_px + 1,) * 2)

@@ -1,4 +1,4 @@
-"""Rendering benchmark: ``python -m pipeline.phantom.bench [--frames 60 --size 320x256 --repeats 3]``.
+"""Rendering benchmark: ``python scripts/bench_phantom.py [--frames 60 --size 320x256 --repeats 3]``.
 
 Prints one JSON line: median wall-clock frames/s and CPU seconds per frame (all threads) of
 :class:`~pipeline.phantom.render.Renderer` on the default procedural airway, after a warm-up,
