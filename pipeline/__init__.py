@@ -4,6 +4,12 @@ Monoscopic endoscope video -> keyframes -> SfM -> dense multi-view stereo -> reg
 patient's CT (similarity ICP over a covariance tree) -> error maps and a report.
 """
 
+import os as _os
+
+# Spinning OpenMP workers (torch, Open3D) slow everything down on a loaded or small machine;
+# this must be set before either library loads.
+_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 from importlib.metadata import PackageNotFoundError, version as _version
 
 try:

@@ -150,10 +150,12 @@ class PipelineResult:
 
 
 def _check_inputs(inp: Inputs, stages: list[str]) -> None:
-    for key, path in (("video or image folder", inp.source), ("intrinsics", inp.intrinsics), ("mask", inp.mask),
-                      ("ground truth folder", inp.ground_truth)):
+    for key, path, hint in (("video or image folder", inp.source, "check the path"),
+                            ("intrinsics file", inp.intrinsics, "pass --intrinsics calib.yaml"),
+                            ("mask image", inp.mask, "check --mask"),
+                            ("ground truth folder", inp.ground_truth, "check --ground-truth (a phantom folder)")):
         if path is not None and not Path(path).exists():
-            raise InputError(f"{key} {path} not found; check the path")
+            raise InputError(f"{key} {path} not found; {hint}")
     for path in inp.ct:
         if not Path(path).exists():
             raise InputError(f"CT {path} not found; pass a mesh (STL/PLY/OBJ/VTK) or a volume (NIfTI/NRRD/MHA/DICOM folder)")

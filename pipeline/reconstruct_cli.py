@@ -2,7 +2,8 @@
 
     endorecon reconstruct VIDEO_OR_FOLDER --intrinsics calib.yaml [--mask FILE] --out DIR
 
-writes ``DIR/frames``, ``DIR/sfm`` and ``DIR/dense`` (cloud.ply, surface.ply; SfM units).
+writes ``DIR/frames``, ``DIR/sfm`` and ``DIR/dense`` (cloud.ply, surface.ply; SfM units), with the
+run folder's bookkeeping: a rerun skips finished stages, ``--force STAGE`` reruns one and what follows.
 """
 
 from __future__ import annotations
@@ -25,31 +26,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="fixed valid-pixel mask image (white = valid); default: detect the field of view")
     p.add_argument("--out", type=Path, required=True, help="run folder (receives frames/, sfm/, dense/)")
     p.add_argument("--fast", action="store_true", help="dense preset 'fast' (half resolution, fewer hypotheses)")
+    p.add_argument("--force", action="append", default=[], metavar="STAGE", help="rerun STAGE and what follows")
 
 
 def main(args: argparse.Namespace, cfg: "pipeline.config.Config") -> int:
-    import time
-
-    from pipeline import dense, frames, sfm
+    from pipeline.config import apply_overrides
     from pipeline.log import get_logger
+    from pipeline.orchestrate import Inputs, run_pipeline
 
     log = get_logger(__name__)
     if args.fast:
-        cfg.dense.preset = "fast"
-    out: Path = args.out
-    times = {}
-    t0 = time.perf_counter()
-    fr = frames.run(cfg.frames, source=args.source, intrinsics=args.intrinsics, out_dir=out / "frames", mask=args.mask)
-    times["frames"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    sf = sfm.run(cfg.sfm, frames_dir=out / "frames", out_dir=out / "sfm")
-    times["sfm"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    de = dense.run(cfg.dense, frames_dir=out / "frames", sfm_dir=out / "sfm", out_dir=out / "dense")
-    times["dense"] = time.perf_counter() - t0
-    log.info(
-        "reconstruct: %d keyframes, %d/%d registered, %d dense points -> %s",
-        len(fr.names), sf.registered, sf.total, de.num_points, de.cloud_path,
-    )
-    log.info("time per stage: %s", ", ".join(f"{k} {v:.1f} s" for k, v in times.items()))
+        cfg = apply_overrides(cfg, ["dense.preset=fast"])
+    inputs = Inputs(source=args.source, intrinsics=args.intrinsics, mask=args.mask)
+    result = run_pipeline(cfg, inputs, args.out, stages=["frames", "sfm", "dense"], force=args.force)
+    sf, de = result.summaries.get("sfm", {}), result.summaries.get("dense", {})
+    log.info("reconstruct: %s/%s registered, %s dense points -> %s", sf.get("registered"), sf.get("total"),
+             de.get("num_points", de.get("points")), args.out / "dense" / "cloud.ply")
+    log.info("time per stage: %s", ", ".join(f"{k} {v:.1f} s" for k, v in result.seconds.items()) or "all up to date")
     return 0

@@ -93,7 +93,8 @@ def main(argv=None) -> int:
         times, res = [], None
         for _ in range(max(1, args.repeat)):
             t0 = time.perf_counter()
-            res = dense(DenseConfig(preset=preset), frames_dir=work / "frames", sfm_dir=work / "sfm", out_dir=work / f"dense_{preset}")
+            res = dense(DenseConfig(preset=preset), frames_dir=work / "frames", sfm_dir=work / "sfm",
+                        out_dir=work / f"dense_{preset}")
             times.append(time.perf_counter() - t0)
         acc = phantom_accuracy(ph, work / "sfm", work / f"dense_{preset}")
         line = {

@@ -13,8 +13,8 @@ class DenseConfig:
     """'auto' (COLMAP PatchMatch where pycolmap has CUDA, else torch plane sweep), 'colmap' or 'torch'."""
 
     preset: str = "quality"
-    """'quality' uses the values below as they are; 'fast' overrides them with half the
-    resolution, half the hypotheses and a 3x3 NCC window (about 4x faster)."""
+    """'quality' uses the values below as they are; 'fast' replaces those left at their
+    defaults by half the resolution, half the hypotheses and a 3x3 NCC window (~6x faster)."""
 
     max_image_size_px: int = 320
     """Longer side of the images the plane sweep works on (pixels)."""

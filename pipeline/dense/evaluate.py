@@ -38,16 +38,24 @@ def seen_surface_points(gt, voxel_mm: float = 0.2, frames: list[int] | None = No
     """True surface points seen by the phantom camera (back-projected depth), voxel-thinned."""
     from pipeline._o3d import o3d
 
-    K = gt.intrinsics.K
-    Kinv = np.linalg.inv(K)
+    import cv2
+
+    intr = gt.intrinsics
+    K = intr.K
     pts = []
     idx = range(len(gt.names)) if frames is None else frames
     for i in idx:
         d = gt.depth_mm[i]
         ok = gt.valid[i] & (d > 0)
         v, u = np.nonzero(ok)
-        rays = Kinv @ np.stack([u, v, np.ones_like(u)]).astype(np.float64)  # OpenCV pixel centres
-        X = (rays * d[v, u]).T
+        uv = np.stack([u, v], 1).astype(np.float64).reshape(-1, 1, 2)  # OpenCV pixel centres
+        if intr.model == "OPENCV_FISHEYE" and intr.is_distorted:
+            xn = cv2.fisheye.undistortPoints(uv, K, np.array(intr.dist[:4])).reshape(-1, 2)
+        elif intr.is_distorted:
+            xn = cv2.undistortPoints(uv, K, np.array(intr.dist)).reshape(-1, 2)
+        else:
+            xn = (uv.reshape(-1, 2) - K[:2, 2]) / [K[0, 0], K[1, 1]]
+        X = np.column_stack([xn, np.ones(len(xn))]) * d[v, u][:, None]  # z-depth along the axis
         pts.append(apply(gt.T_ct_from_camera[i], X))
     P = np.concatenate(pts)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))

@@ -41,14 +41,18 @@ class DenseResult:
 
 
 def resolve(cfg: DenseConfig) -> DenseConfig:
-    """``cfg`` with its preset applied ('quality' = the values as given, 'fast' = cheaper)."""
+    """``cfg`` with its preset applied ('quality' = the values as given, 'fast' = cheaper
+    values for the fields left at their defaults)."""
     if cfg.preset not in PRESETS:
         raise ConfigError(f"dense.preset {cfg.preset!r} unknown; use one of {', '.join(PRESETS)}")
     if cfg.backend not in ("auto", "colmap", "torch"):
         raise ConfigError(f"dense.backend {cfg.backend!r} unknown; use auto, colmap or torch")
     if cfg.num_hypotheses < 3:
         raise ConfigError("dense.num_hypotheses must be at least 3")
-    return dataclasses.replace(cfg, **PRESETS[cfg.preset])
+    # a preset changes only the fields still at their defaults: explicit settings win
+    default = DenseConfig()
+    changes = {k: v for k, v in PRESETS[cfg.preset].items() if getattr(cfg, k) == getattr(default, k)}
+    return dataclasses.replace(cfg, **changes)
 
 
 def _torch_device(name: str):

@@ -314,6 +314,7 @@ class Undistorter:
                         scales.append((-0.5 - c[axis]) / (lo * f[axis]))
                 s = min(scales)
                 if s < 1.0:
+                    s = float(s)
                     self.out = Intrinsics("PINHOLE", out_w, out_h, base.fx * s, base.fy * s, base.cx, base.cy)
         Knew = self.out.K
         if fisheye:
@@ -407,7 +408,8 @@ def run(cfg: FramesConfig, *, source: Path, intrinsics: Path, out_dir: Path, mas
         if fixed_mask_src is not None:
             m_small = cv2.resize(fixed_mask_src.astype(np.uint8), small.shape[::-1], interpolation=cv2.INTER_NEAREST)
         sharp.append(sharpness(small, m_small))
-        thumb = cv2.resize(gray, (THUMB_PX, max(1, round(THUMB_PX * height / width))), interpolation=cv2.INTER_AREA).astype(np.float32)
+        thumb_size = (THUMB_PX, max(1, round(THUMB_PX * height / width)))
+        thumb = cv2.resize(gray, thumb_size, interpolation=cv2.INTER_AREA).astype(np.float32)
         motion.append(0.0 if prev is None else float(np.mean(np.abs(thumb - prev))))
         prev = thumb
         if mean_acc is None:
@@ -469,7 +471,9 @@ def run(cfg: FramesConfig, *, source: Path, intrinsics: Path, out_dir: Path, mas
             valid = fov.copy()
             spec_frac = 0.0
             if cfg.mask_specular:
-                spec = specular_mask(img, cfg.specular_value, cfg.specular_max_saturation, cfg.specular_dilate_px, cfg.specular_min_area_px)
+                spec = specular_mask(
+                    img, cfg.specular_value, cfg.specular_max_saturation, cfg.specular_dilate_px, cfg.specular_min_area_px
+                )
                 spec_frac = float((spec & fov).sum() / max(1, fov.sum()))
                 valid &= ~spec
             if not cv2.imwrite(str(img_tmp / f"{name}.png"), img):

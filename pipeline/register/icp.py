@@ -52,7 +52,7 @@ class IcpOutcome:
     history: list[dict] = field(default_factory=list)
 
 
-def _step(x: np.ndarray, m: mt.Matches, opts: IcpOptions, scale: float) -> np.ndarray:
+def _step(x: np.ndarray, m: mt.Matches, opts: IcpOptions) -> np.ndarray:
     w = m.weights
     keep = w > 0
     if opts.metric == "point_to_plane":
@@ -103,7 +103,7 @@ def run_icp(
             reason = "too_few_matches"
             break
         try:
-            dT = _step(x, m, opts, scale_now)
+            dT = _step(x, m, opts)
         except (ValueError, np.linalg.LinAlgError):
             reason = "degenerate"
             break

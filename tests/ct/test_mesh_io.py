@@ -9,13 +9,6 @@ from pipeline.errors import InputError
 from .conftest import open_cylinder, write_vtk_legacy_ascii, write_vtk_legacy_binary, write_vtp
 
 
-def _same_surface(V, F, V2, F2, tol):
-    """Same triangles as sets of corner coordinates (order of vertices may differ)."""
-    a = np.sort(np.round(V[F] / tol).astype(np.int64).reshape(len(F), -1), axis=0)
-    b = np.sort(np.round(V2[F2] / tol).astype(np.int64).reshape(len(F2), -1), axis=0)
-    return a.shape == b.shape and np.array_equal(a, b)
-
-
 @pytest.mark.parametrize("fmt", ["stl", "ply", "obj", "off"])
 def test_trimesh_formats_roundtrip(tmp_path, fmt):
     import trimesh
@@ -28,11 +21,14 @@ def test_trimesh_formats_roundtrip(tmp_path, fmt):
     assert np.allclose(np.sort(V2[F2].reshape(-1, 3), axis=0), np.sort(V[F].reshape(-1, 3), axis=0), atol=1e-4)
 
 
-@pytest.mark.parametrize("writer", [write_vtk_legacy_ascii, write_vtk_legacy_binary, lambda p, V, F: write_vtp(p, V, F, False),
-                                    lambda p, V, F: write_vtp(p, V, F, True)])
-def test_vtk_readers(tmp_path, writer):
+@pytest.mark.parametrize(
+    "writer,suffix",
+    [(write_vtk_legacy_ascii, ".vtk"), (write_vtk_legacy_binary, ".vtk"),
+     (lambda p, V, F: write_vtp(p, V, F, binary=False), ".vtp"), (lambda p, V, F: write_vtp(p, V, F, binary=True), ".vtp")],
+    ids=["vtk-ascii", "vtk-binary", "vtp-ascii", "vtp-binary"],
+)
+def test_vtk_readers(tmp_path, writer, suffix):
     V, F = open_cylinder(sections=10, rings=3)
-    suffix = ".vtp" if "vtp" in getattr(writer, "__name__", "") or writer.__name__ == "<lambda>" else ".vtk"
     path = tmp_path / f"m{suffix}"
     writer(path, V, F)
     V2, F2 = load_ct_mesh(path, "mm")

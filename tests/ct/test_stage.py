@@ -3,7 +3,6 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.ct.clean import vertex_normals
 from pipeline.ct.config import CtConfig
 from pipeline.ct.stage import run
 from pipeline.errors import InputError

@@ -107,3 +107,11 @@ def test_config_errors_name_the_key(tmp_path):
         (tmp_path / "model").mkdir()
         with pytest.raises(ConfigError, match="CUDA"):
             run(DenseConfig(backend="colmap"), frames_dir=tmp_path, sfm_dir=tmp_path, out_dir=tmp_path / "d")
+
+
+def test_fast_preset_keeps_explicit_settings():
+    from pipeline.dense import DenseConfig
+    from pipeline.dense.stage import resolve
+
+    fast = resolve(DenseConfig(preset="fast", num_hypotheses=48))
+    assert fast.num_hypotheses == 48 and fast.max_image_size_px == 160

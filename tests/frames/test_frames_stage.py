@@ -195,13 +195,13 @@ def test_clear_errors(tmp_path):
 
 
 def test_fisheye_undistortion_keeps_the_whole_field_of_view():
-    intr = Intrinsics("OPENCV_FISHEYE", 320, 256, 110.0, 110.0, 159.5, 127.5, (-0.02, 0.004, -0.001, 0.0))
+    intr = Intrinsics("OPENCV_FISHEYE", 320, 256, 150.0, 150.0, 159.5, 127.5, (-0.02, 0.004, -0.001, 0.0))
     yy, xx = np.mgrid[:256, :320]
     valid = np.hypot(xx - 159.5, yy - 127.5) <= 150
     und = Undistorter(intr, 320, 256, valid=valid)
-    assert und.out.fx < 110.0 and und.out.fx == und.out.fy
+    assert und.out.fx < 150.0 and und.out.fx == und.out.fy
     crop = Undistorter(intr, 320, 256, valid=valid, keep_fov=False)
-    assert crop.out.fx == pytest.approx(110.0)
+    assert crop.out.fx == pytest.approx(150.0)
     contours, _ = cv2.findContours(valid.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     edge = np.concatenate(contours).reshape(-1, 1, 2).astype(np.float64)
     out = cv2.fisheye.undistortPoints(edge, intr.K, np.array(intr.dist), P=und.out.K).reshape(-1, 2)

@@ -68,3 +68,19 @@ def phantom_scene() -> Scene:
 def tube_scene() -> Scene:
     """An independent bent, bifurcating tube (this package's own generator), ~40k triangles."""
     return _scene(syn.bent_bifurcating_airway(40_000, seed=0))
+
+
+@pytest.fixture(scope="session")
+def airway_scene() -> Scene:
+    """The real upper airway (PD01 pharynx + larynx + trachea, centimetres -> mm)."""
+    from pipeline.ct.clean import clean_mesh
+    from pipeline.ct.mesh_io import load_ct_mesh
+    from tests.conftest import shared_path
+
+    base = shared_path("upper-airway-pd01")
+    parts = [load_ct_mesh(base / f"{n}.stl.gz", "cm") for n in ("pharynx", "larynx", "trachea")]
+    V = np.vstack([p[0] for p in parts])
+    off = np.cumsum([0] + [len(p[0]) for p in parts[:-1]])
+    F = np.vstack([p[1] + o for p, o in zip(parts, off)])
+    V, F, _ = clean_mesh(V, F, name="upper airway")
+    return _scene(syn.Tube(V, F, syn.centreline_of_tube(V)))

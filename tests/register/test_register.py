@@ -33,6 +33,15 @@ def test_random_similarities_on_phantom(phantom_scene):
     assert sum(s for err, s in results if err <= 0.25) >= n_ok - 1
 
 
+def test_random_similarities_on_real_airway(airway_scene):
+    """The same kind of trials against the real (CT-derived) upper-airway mesh."""
+    for trial in range(3):
+        p = make_problem(airway_scene.tube, 2000 + trial, n_points=6000)
+        reg = _run(airway_scene, p)
+        err = max_error_mm(reg.T_ct_from_cloud, p)
+        assert err <= 0.25 and reg.success, (trial, err, reg.failure_reason)
+
+
 def test_result_fields_and_inverse(tube_scene):
     p = make_problem(tube_scene.tube, 7, n_points=10000)
     reg = _run(tube_scene, p)
