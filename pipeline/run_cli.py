@@ -29,7 +29,7 @@ def summarise(result, log) -> None:
     if sf:
         lines.append(f"frames: {sf.get('registered', '?')}/{sf.get('total', fr.get('selected', '?'))} registered")
     if de:
-        lines.append(f"dense points: {de.get('points', de.get('n_points', '?'))}")
+        lines.append(f"dense points: {de.get('num_points', '?')}")
     rg = s.get("register") or {}
     if rg:
         ok = "ok" if rg.get("success") else "FAILED"
