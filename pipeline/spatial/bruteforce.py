@@ -1,10 +1,10 @@
 """Brute-force closest points in plain numpy: the oracle of the tests.
 
 Deliberately a different method from the C++ core: for every (query, triangle) pair it solves
-the seed's least-squares system for the plane coordinates (lambda, mu) and keeps the plane
-projection when it falls inside the triangle; the three clamped edge projections are always
-candidates too, and the minimum over the candidates wins (so zero-area triangles need no special
-case). Vectorised over chunks of queries x all triangles.
+the seed's least-squares system for the plane coordinates (lambda, mu) and keeps the point
+a + lambda ab + mu ac when it falls inside the triangle; the three clamped edge projections are
+always candidates too, and the minimum over the candidates wins (so zero-area triangles need no
+special case, and an ill-conditioned solve on a needle can only lose to the exact edges). Vectorised over chunks of queries x all triangles.
 """
 
 from __future__ import annotations
@@ -82,8 +82,12 @@ def _run_chunks(p, a, b, ab, ac, bc, g11, g12, g22, det, planar, unit_n, m, out_
             lam = (g22 * r1 - g12 * r2) / det
             mu = (g11 * r2 - g12 * r1) / det
         inside = planar[None] & (lam >= 0) & (mu >= 0) & (lam + mu <= 1)
-        sd = np.einsum("mfk,fk->mf", ap, unit_n)
-        d_face = np.where(inside, sd * sd, np.inf)
+        # The face candidate is the actual point a + lam ab + mu ac, so an ill-conditioned
+        # solve (needles) can only give a point of the triangle that is too far, never a
+        # distance that is too short; the exact edges then win.
+        lam0, mu0 = np.where(inside, lam, 0.0), np.where(inside, mu, 0.0)
+        res = ap - lam0[..., None] * ab[None] - mu0[..., None] * ac[None]
+        d_face = np.where(inside, np.einsum("mfk,mfk->mf", res, res), np.inf)
         cand = np.stack([d_face, d_ab, d_bc, d_ac])  # (4, k, F)
         which = np.argmin(cand, axis=0)
         d2 = np.take_along_axis(cand, which[None], 0)[0]
@@ -95,8 +99,9 @@ def _run_chunks(p, a, b, ab, ac, bc, g11, g12, g22, det, planar, unit_n, m, out_
         bary = np.zeros((k, 3))
         # face
         sel = w == 0
-        pts[sel] = q[sel] - sd[r, best][sel, None] * unit_n[best][sel]
-        bary[sel] = np.stack([1 - lam[r, best] - mu[r, best], lam[r, best], mu[r, best]], 1)[sel]
+        lb, mb = lam[r, best][sel], mu[r, best][sel]
+        pts[sel] = qa[sel] + lb[:, None] * ab[best][sel] + mb[:, None] * ac[best][sel]
+        bary[sel] = np.stack([1 - lb - mb, lb, mb], 1)
         # edges: ab (corners 0,1), bc (1,2), ac (0,2)
         for code, t_e, start, e, i0, i1 in (
             (1, t_ab, qa, ab, 0, 1),

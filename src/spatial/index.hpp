@@ -70,7 +70,7 @@ inline uint64_t spread_bits21(uint64_t x) {
 // box; empty for small batches (not worth it).
 inline std::vector<int64_t> morton_order(const double* p, int64_t n) {
   std::vector<int64_t> order;
-  if (n < 4096) return order;
+  if (n < 512) return order;
   double lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
   for (int64_t i = 0; i < n; ++i)
     for (int k = 0; k < 3; ++k) {
@@ -95,7 +95,7 @@ inline std::vector<int64_t> morton_order(const double* p, int64_t n) {
 // Batched query loop shared by all strategies; Derived provides
 //   void search(const double* p, Hit& hit) const  (improves hit; hit.d2 is the bound)
 //   void search_from(const double* p, Hit& hit) const  (same, hit.slot >= 0 is a seed)
-//   const Things& things() const
+//   Things things_  (the slot storage: test / exact / slots)
 template <class Derived, class Things>
 class IndexImpl : public Index {
  public:

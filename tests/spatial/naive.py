@@ -68,3 +68,38 @@ def closest_distances(vertices, faces, points, *, segments_only=False):
         p = tuple(map(float, p))
         out.append(min(math.dist(p, fn(p, *(tuple(map(float, vertices[i])) for i in f))) for f in faces))
     return out
+
+
+def exact_distance_squared(p, a, b, c):
+    """Squared distance from p to triangle abc in exact rational arithmetic (the float inputs
+    are converted exactly): the plane projection when its exact plane coordinates lie in the
+    triangle, and the three clamped edge projections; the minimum wins."""
+    from fractions import Fraction
+
+    p, a, b, c = ([Fraction(float(x)) for x in v] for v in (p, a, b, c))
+
+    def sub(u, v):
+        return [u[i] - v[i] for i in range(3)]
+
+    def dot(u, v):
+        return sum(u[i] * v[i] for i in range(3))
+
+    ab, ac, ap = sub(b, a), sub(c, a), sub(p, a)
+    g11, g12, g22 = dot(ab, ab), dot(ab, ac), dot(ac, ac)
+    det = g11 * g22 - g12 * g12
+    best = None
+    if det != 0:
+        r1, r2 = dot(ab, ap), dot(ac, ap)
+        lam, mu = (g22 * r1 - g12 * r2) / det, (g11 * r2 - g12 * r1) / det
+        if lam >= 0 and mu >= 0 and lam + mu <= 1:
+            r = [ap[i] - lam * ab[i] - mu * ac[i] for i in range(3)]
+            best = dot(r, r)
+    for s, e in ((a, b), (b, c), (c, a)):
+        se = sub(e, s)
+        ee = dot(se, se)
+        t = Fraction(0) if ee == 0 else min(Fraction(1), max(Fraction(0), dot(sub(p, s), se) / ee))
+        r = [p[i] - s[i] - t * se[i] for i in range(3)]
+        v = dot(r, r)
+        if best is None or v < best:
+            best = v
+    return best

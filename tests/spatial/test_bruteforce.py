@@ -35,3 +35,32 @@ def test_oracle_on_zero_area_triangles_matches_segments():
     q = rng.normal(size=(30, 3)) * 3
     res = closest_points_bruteforce(v, zero, q)
     np.testing.assert_allclose(res.distances, closest_distances(v, zero, q, segments_only=True), rtol=1e-10, atol=1e-13)
+
+
+@pytest.mark.parametrize("width", [1e-4, 1e-9, 1e-11, 1e-13])
+def test_engine_and_oracle_on_needles_match_exact_arithmetic(width):
+    """Needles (width relative to length) against exact rational arithmetic: the engine to 1e-9
+    relative; the oracle never reports a distance shorter than the exact one, and is exact up to
+    the needle's width."""
+    from pipeline.spatial import CovarianceTree
+
+    from .naive import exact_distance_squared
+
+    rng = np.random.default_rng(9)
+    v, f = [], []
+    for i in range(12):
+        a, d = rng.normal(size=3) * 3, rng.normal(size=3)
+        e = np.cross(d, rng.normal(size=3))
+        e /= np.linalg.norm(e)
+        v += [a, a + d, a + rng.uniform(0, 1) * d + width * np.linalg.norm(d) * e]
+        f.append([3 * i, 3 * i + 1, 3 * i + 2])
+    v, f = np.array(v), np.array(f)
+    q = v[rng.integers(0, len(v), 25)] + rng.normal(size=(25, 3)) * rng.choice([1e-6, 1e-3, 1.0], size=(25, 1))
+    exact = np.array([float(min(exact_distance_squared(p, *v[t]) for t in f)) ** 0.5 for p in q])
+    # absolute floor: float64 resolution of the coordinates (|x| ~ 10)
+    atol = 1e-13 * np.abs(np.concatenate([v, q])).max()
+    res = CovarianceTree(v, f).closest_points(q)
+    np.testing.assert_allclose(res.distances, exact, rtol=1e-9, atol=atol)
+    ref = closest_points_bruteforce(v, f, q)
+    assert (ref.distances >= exact * (1 - 1e-12) - atol).all()
+    np.testing.assert_allclose(ref.distances, exact, rtol=1e-9, atol=atol + 4 * width * 3)

@@ -87,7 +87,7 @@ def test_hints_never_change_the_answer(strategy, case):
 def test_strategies_agree_with_each_other_on_a_larger_tube():
     rng = np.random.default_rng(3)
     v, f = small_tube(20000)
-    q = queries_around(rng, v, f, n=2000)  # > 4096 queries: the Morton-ordered path
+    q = queries_around(rng, v, f, n=2000)  # >= 512 queries: the Morton-ordered path
     q = np.concatenate([q, q + 0.01])
     ref = CovarianceTree(v, f).closest_points(q)
     sub = rng.choice(len(q), 300, replace=False)
