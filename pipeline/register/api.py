@@ -234,6 +234,8 @@ def register_points(
         translation_tol=cfg.translation_tol,
         threads=threads,
         stage="fine",
+        # the fine stage polishes: the scale may not run away (a collapse is a wrong basin)
+        scale_bounds=(float(np.cbrt(np.linalg.det(T_start[:3, :3]))) / 2, float(np.cbrt(np.linalg.det(T_start[:3, :3]))) * 2),
     )
     idx_f = _subsample(len(P), cfg.fine_points, rng)
     fine = run_icp(P[idx_f], target, T_start, fine_opts, hints=hints_all[idx_f])

@@ -1,8 +1,8 @@
 """Synthetic registration problems with ground truth (benchmark and tests).
 
 * :func:`bent_bifurcating_airway`: a bent, tapering tube that splits into two asymmetric
-  branches (a stand-in until ``pipeline.phantom.anatomy.make_airway`` exists), meshed to a
-  requested triangle count.
+  branches, meshed to a requested triangle count (an anatomy independent of
+  ``pipeline.phantom.anatomy.make_airway``, which the benchmark uses by default).
 * :func:`centreline_of_tube`: an approximate centreline of a tube-like mesh (the real airway).
 * :func:`camera_visible_cloud`: what a forward-looking camera moving along a centreline sees:
   ray hits from poses along a connected stretch, grown until the seen wall area reaches a

@@ -3,6 +3,8 @@
 // one leaf are adjacent in memory) and keeps the slot -> original index map and its inverse.
 #pragma once
 
+#include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <vector>
 
@@ -46,7 +48,9 @@ struct Slots {
 
 struct TriangleThings {
   static constexpr int K = 3;
-  static constexpr int STRIDE = 12;  // a, b, c, unit normal (zero for degenerate)
+  // a, b, c, unit normal (zero for degenerate), radius of the ball around the centroid
+  // (a + b + c) / 3 that holds the corners
+  static constexpr int STRIDE = 13;
   std::vector<double> data;
   Slots slots;
 
@@ -58,11 +62,22 @@ struct TriangleThings {
       for (int k = 0; k < 3; ++k)
         for (int i = 0; i < 3; ++i) t[3 * k + i] = in.vert(perm[s], k)[i];
       triangle_normal(t, t + 3, t + 6, t + 9);
+      double g[3], r2 = 0.0;
+      centroid(t, g);
+      for (int k = 0; k < 3; ++k) {
+        const double d[3] = {t[3 * k] - g[0], t[3 * k + 1] - g[1], t[3 * k + 2] - g[2]};
+        r2 = std::max(r2, dot3(d, d));
+      }
+      t[12] = std::sqrt(r2) * (1.0 + 1e-9);
     }
     slots.set(perm);
   }
   int64_t size() const { return static_cast<int64_t>(slots.ids.size()); }
   size_t nbytes() const { return data.capacity() * sizeof(double) + slots.nbytes(); }
+
+  static inline void centroid(const double* t, double* g) {
+    for (int i = 0; i < 3; ++i) g[i] = (t[i] + t[3 + i] + t[6 + i]) * (1.0 / 3.0);
+  }
 
   // Updates `hit` when the thing in `slot` is strictly closer than hit.d2.
   inline void test(int64_t slot, const double* p, Hit& hit) const {
@@ -70,7 +85,25 @@ struct TriangleThings {
     const double* t = &data[slot * STRIDE];
     // The distance to the plane is a lower bound on the distance to the triangle.
     const double s = (p[0] - t[0]) * t[9] + (p[1] - t[1]) * t[10] + (p[2] - t[2]) * t[11];
-    if (s * s >= hit.d2) return;
+    const double s2 = s * s;
+    if (s2 >= hit.d2) return;
+    // So is the one from the disc (centroid g, radius rho) in the plane that holds the triangle:
+    // with s' the distance of p from the plane through g parallel to it, the in-plane offset of
+    // p from the triangle is at least sqrt(|p - g|^2 - s'^2) - rho.
+#ifndef SPATIAL_NO_DISC
+    {
+      double g[3];
+      centroid(t, g);
+      const double dg[3] = {p[0] - g[0], p[1] - g[1], p[2] - g[2]};
+      const double sg = dg[0] * t[9] + dg[1] * t[10] + dg[2] * t[11];
+      const double q2 = dot3(dg, dg) - sg * sg;
+      const double rho = t[12];
+      if (q2 > rho * rho) {
+        const double off = std::sqrt(q2) - rho;
+        if (s2 + off * off >= hit.d2) return;
+      }
+    }
+#endif
     SPATIAL_COUNT(g_full_tests);
     TriHit h;
     closest_on_triangle(p, t, t + 3, t + 6, t + 9, h);

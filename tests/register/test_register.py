@@ -78,6 +78,19 @@ def test_given_initial_transform_and_landmarks(tube_scene):
     assert reg.success and max_error_mm(reg.T_ct_from_cloud, p) < 0.25
 
 
+def test_failures_of_a_crippled_search_are_flagged(tube_scene):
+    """With 4 initial candidates some trials land in wrong basins: each of those is flagged."""
+    cfg = RegisterConfig(positions=2, roll_samples=1, so3_samples=0, scale_factors=[1.0], refine_candidates=2)
+    failures = 0
+    for trial in range(8):
+        p = make_problem(tube_scene.tube, 3000 + trial, n_points=5000)
+        reg = register_points(p.cloud, tube_scene.tree, tube_scene.tube.vertices, tube_scene.tube.faces, cfg, target=tube_scene.target)
+        if max_error_mm(reg.T_ct_from_cloud, p) > 0.25:
+            failures += 1
+            assert not reg.success and reg.failure_reason and reg.confidence == 0.0
+    assert failures >= 1  # the crippled search does fail on these seeds (else this test proves nothing)
+
+
 def test_failure_flag_on_featureless_cylinder():
     """A straight circular tube: sliding and rolling fit equally well -> ambiguous, flagged."""
     import trimesh
