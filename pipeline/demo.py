@@ -15,7 +15,8 @@ HELP = "make a small phantom (video + CT) and run the whole pipeline on it, with
 #: The demo's preset, layered under the user's --config and --set: a small phantom and a fast
 #: dense preset so that the whole run takes a few minutes on two cores.
 DEMO_PRESET: dict = {
-    "phantom": {"endoscope": {"frames": 40}},
+    # a bifurcation makes the true pose the unique best fit of the partial, tube-like view
+    "phantom": {"endoscope": {"frames": 40}, "airway": {"bifurcation": True}},
 }
 
 

@@ -228,6 +228,20 @@ def extract_airway(img, *, threshold_hu: float, hu_offset: str = "auto", seed_po
         verts_zyx, faces, _, _ = marching_cubes(field, level=thr, spacing=(1.0, 1.0, 1.0), allow_degenerate=False)
     except (ValueError, RuntimeError) as exc:
         raise InputError(f"no iso-surface at {thr:g} around the airway component ({exc})") from exc
+    # drop the artificial cuts (where the component touches other air or the volume's border):
+    # there the real image is air on both sides, on the wall it crosses the threshold
+    real = ndimage.map_coordinates(vol, (verts_zyx - 1.0).T, order=1, mode="nearest")
+    air_level = float(np.median(vol[mask]))
+    cut = real < thr - 0.5 * (thr - air_level)
+    keep = ~cut[faces].any(axis=1)
+    n_cut = int((~keep).sum())
+    if keep.sum() < 4:
+        raise InputError(f"the airway component has no wall crossing {thr:g} (only cuts); check --threshold")
+    faces = faces[keep]
+    used = np.unique(faces)
+    remap = np.full(len(verts_zyx), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    verts_zyx, faces = verts_zyx[used], remap[faces]
     # continuous index (x, y, z) -> physical point
     idx_xyz = verts_zyx[:, ::-1].astype(np.float64) - 1.0  # undo the padding
     D = np.array(img.GetDirection()).reshape(3, 3)
@@ -243,7 +257,7 @@ def extract_airway(img, *, threshold_hu: float, hu_offset: str = "auto", seed_po
         V = np.asarray(m.vertices)
     if target_triangles and len(F) > target_triangles:
         V, F = decimate(V, F, target_triangles)
-    info = {"threshold": thr, "component": how, "air_voxels": int(mask.sum()), "spacing_mm": sp.tolist(), "size": list(img.GetSize())}
+    info = {"threshold": thr, "component": how, "air_voxels": int(mask.sum()), "cut_faces_dropped": n_cut, "spacing_mm": sp.tolist(), "size": list(img.GetSize())}
     return V, F, info, warnings
 
 

@@ -147,15 +147,7 @@ NB_MODULE(_core, m) {
       .def_prop_ro("size", &spatial::Index::size, "Number of things (faces or points).")
       .def_prop_ro("nbytes", &spatial::Index::nbytes, "Bytes held by the structure.")
       .def_prop_ro("n_nodes", [](const spatial::Index& i) { return i.stats().n_nodes; })
-      .def_prop_ro("depth", [](const spatial::Index& i) { return i.stats().depth; })
-      .def_prop_ro(
-          "hint_counters",
-          [](const spatial::Index& i) {
-            const spatial::HintCounters c = i.hint_counters();
-            return nb::make_tuple(c.certified, c.fallback);
-          },
-          "(certified, fallback): hinted queries answered by the leaf-neighbourhood certificate "
-          "and those that needed the full search, cumulative (0, 0 for other strategies).");
+      .def_prop_ro("depth", [](const spatial::Index& i) { return i.stats().depth; });
 
   m.def("build_mesh", &build_mesh, "kind"_a, "vertices"_a, "faces"_a, "leaf_size"_a = 8,
         "min_diag"_a = 0.0, "threads"_a = 0,

@@ -6,7 +6,6 @@
 #pragma once
 
 #include <algorithm>
-#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <limits>
@@ -15,8 +14,6 @@
 #include <stdexcept>
 #include <string>
 #include <thread>
-#include <type_traits>
-#include <utility>
 #include <vector>
 
 #include "geometry.hpp"
@@ -44,13 +41,6 @@ struct Stats {
   int depth = 0;
 };
 
-// Diagnostic counters of hinted queries (cumulative over the life of an index): how many were
-// answered by the leaf-neighbourhood certificate, and how many fell back to the full search.
-struct HintCounters {
-  int64_t certified = 0;
-  int64_t fallback = 0;
-};
-
 class Index {
  public:
   virtual ~Index() = default;
@@ -60,7 +50,6 @@ class Index {
   virtual int64_t size() const = 0;
   virtual size_t nbytes() const = 0;
   virtual Stats stats() const = 0;
-  virtual HintCounters hint_counters() const { return HintCounters{}; }
 };
 
 constexpr int STACK_SIZE = 512;
@@ -139,7 +128,6 @@ class IndexImpl : public Index {
     std::vector<int64_t> order = morton_order(points, n);
     parallel_for(n, threads, 1024, [&](int64_t begin, int64_t end) {
       int64_t prev_slot = -1;
-      int64_t certified = 0, fallback = 0;
       for (int64_t j = begin; j < end; ++j) {
         const int64_t i = order.empty() ? j : order[j];
         const double* p = points + 3 * i;
@@ -153,16 +141,11 @@ class IndexImpl : public Index {
         if (hit.slot >= 0) {
           // a hint: search bottom-up from its leaf (where the strategy supports it)
           if (prev_slot >= 0 && prev_slot != hit.slot) th.test(prev_slot, p, hit);
-          if constexpr (std::is_same_v<decltype(self.search_from(p, hit)), bool>) {
-            if (self.search_from(p, hit))
-              ++certified;
-            else
-              ++fallback;
-          } else {
-            self.search_from(p, hit);
-          }
+          self.search_from(p, hit);
         } else {
           // no hint: the previous (Morton-adjacent) answer only tightens the initial bound
+          // (a bottom-up search from its leaf was tried: fewer box tests, more triangle
+          // tests, slower on the tube)
           if (prev_slot >= 0) th.test(prev_slot, p, hit);
           self.search(p, hit);
         }
@@ -189,9 +172,6 @@ class IndexImpl : public Index {
           out.ids[i] = -1;
         }
       }
-      if constexpr (std::is_same_v<decltype(self.search_from(points, std::declval<Hit&>())),
-                                   bool>)
-        self.count_hints(certified, fallback);
     });
   }
   int64_t size() const override { return static_cast<const Derived&>(*this).things_.size(); }
@@ -669,158 +649,6 @@ class KDTree : public IndexImpl<KDTree<Things>, Things> {
 };
 
 // ---------------------------------------------------------------------------------------------
-// Cell neighbourhoods of an oriented-box tree (the warm-query certificate).
-//
-// Cells partition the tree: a cell is a node with at most CELL_SIZE things whose parent has
-// more (or a larger leaf, or the root). For every cell C: the NBR_K cells M nearest to it by a
-// lower bound gap(C, M) of the distance between their boxes (C itself first, gap 0), sorted by
-// gap, and a clearance r(C) <= gap(C, M') for every cell M' not listed. Every triangle lies in
-// the box of its cell, so for a query p with e = dist(p, box C) every triangle outside the
-// listed cells is at least r(C) - e from p: once the listed cells are searched with bound b,
-// b <= r(C) - e proves that the answer is final (nothing outside can be strictly closer).
-#ifndef SPATIAL_NBR_K
-#define SPATIAL_NBR_K 32
-#endif
-#ifndef SPATIAL_CELL_SIZE
-#define SPATIAL_CELL_SIZE 64
-#endif
-constexpr int NBR_K = SPATIAL_NBR_K;
-constexpr int CELL_SIZE = SPATIAL_CELL_SIZE;
-
-struct NbrEntry {
-  int32_t node;
-  float gap;  // rounded down
-};
-
-// A float not above x (x >= 0), with a relative safety margin for the rounding of the bounds.
-inline float float_below(double x) {
-  x = x * (1.0 - 1e-9) - 1e-300;
-  if (!(x > 0.0)) return 0.0f;
-  if (std::isinf(x)) return INFINITY;
-  float f = static_cast<float>(x);
-  if (static_cast<double>(f) > x) f = std::nextafter(f, 0.0f);
-  return f;
-}
-
-// Lower bound of the distance between the points of two oriented boxes: the largest of the
-// separations along the six face normals and the two centre-to-box bounds.
-inline double obb_gap(const ObbNode& a, const ObbNode& b) {
-  const double t[3] = {b.c[0] - a.c[0], b.c[1] - a.c[1], b.c[2] - a.c[2]};
-  double A[3][3];
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j)
-      A[i][j] = std::fabs(a.R[3 * i] * b.R[3 * j] + a.R[3 * i + 1] * b.R[3 * j + 1] +
-                          a.R[3 * i + 2] * b.R[3 * j + 2]);
-  double gap = 0.0;
-  for (int i = 0; i < 3; ++i) {
-    const double ta = std::fabs(a.R[3 * i] * t[0] + a.R[3 * i + 1] * t[1] + a.R[3 * i + 2] * t[2]);
-    const double ra = a.h[i] + b.h[0] * A[i][0] + b.h[1] * A[i][1] + b.h[2] * A[i][2];
-    gap = std::max(gap, ta - ra);
-    const double tb = std::fabs(b.R[3 * i] * t[0] + b.R[3 * i + 1] * t[1] + b.R[3 * i + 2] * t[2]);
-    const double rb = b.h[i] + a.h[0] * A[0][i] + a.h[1] * A[1][i] + a.h[2] * A[2][i];
-    gap = std::max(gap, tb - rb);
-  }
-  const double ra = std::sqrt(dot3(a.h, a.h)), rb = std::sqrt(dot3(b.h, b.h));
-  gap = std::max(gap, std::sqrt(b.dist2(a.c)) - ra);
-  gap = std::max(gap, std::sqrt(a.dist2(b.c)) - rb);
-  // rounding: relative to the magnitudes involved
-  return gap - 1e-12 * (std::sqrt(dot3(t, t)) + ra + rb);
-}
-
-// Fills cell (n_nodes: the cell of every node at or below cell level, -1 above), off
-// (n_nodes + 1), ent and clear (n_nodes; meaningful for cells).
-inline void build_neighbourhoods(const std::vector<ObbNode>& nodes,
-                                 const std::vector<int32_t>& parent, int threads,
-                                 std::vector<int32_t>& cell, std::vector<int32_t>& off,
-                                 std::vector<NbrEntry>& ent, std::vector<float>& clear) {
-  const int64_t nn = static_cast<int64_t>(nodes.size());
-  // nodes are stored parents before children (children are appended after their parent)
-  cell.assign(nn, -1);
-  std::vector<int32_t> cells;
-  for (int64_t i = 0; i < nn; ++i) {
-    const int32_t par = parent[i];
-    if (par >= 0 && cell[par] >= 0) {
-      cell[i] = cell[par];
-    } else if (nodes[i].count <= CELL_SIZE || nodes[i].child < 0) {
-      cell[i] = static_cast<int32_t>(i);
-      cells.push_back(static_cast<int32_t>(i));
-    }
-  }
-  const int64_t nc = static_cast<int64_t>(cells.size());
-  std::vector<std::pair<double, int32_t>> best(static_cast<size_t>(nc) * (NBR_K + 1));
-  std::vector<int32_t> cnt(nc, 0);
-  parallel_for(nc, threads, 64, [&](int64_t b, int64_t e) {
-    StackEntry stack[STACK_SIZE];
-    for (int64_t ci = b; ci < e; ++ci) {
-      const int32_t C = cells[ci];
-      const ObbNode& cb = nodes[C];
-      const double rho = std::sqrt(dot3(cb.h, cb.h));
-      std::pair<double, int32_t>* heap = &best[static_cast<size_t>(ci) * (NBR_K + 1)];
-      int n = 0;  // sorted ascending, at most NBR_K + 1
-      auto cut = [&]() { return n == NBR_K + 1 ? heap[NBR_K].first : INFINITY; };
-      auto add = [&](int32_t M, double d) {
-        if (!(d < cut())) return;
-        int j = n < NBR_K + 1 ? n++ : NBR_K;
-        while (j > 0 && heap[j - 1].first > d) {
-          heap[j] = heap[j - 1];
-          --j;
-        }
-        heap[j] = {d, M};
-      };
-      // Bottom-up from C: the sibling subtree of every ancestor, top-down, nearer child first,
-      // down to cell level. A subtree is skipped when its box is no closer to the sphere around
-      // box C than the current cut (the (K+1)-th gap so far, which only decreases): its
-      // triangles lie in its box, so they are at least the final clearance away from box C.
-      add(C, 0.0);
-      int32_t node = C;
-      while (node != 0) {
-        const int32_t par = parent[node];
-        const int32_t sib = (nodes[par].child == node) ? node + 1 : node - 1;
-        node = par;
-        int sp = 0;
-        const double g0 = std::sqrt(nodes[sib].dist2(cb.c)) - rho;
-        if (!(g0 < cut())) continue;
-        stack[sp++] = StackEntry{sib, g0};
-        while (sp > 0) {
-          const StackEntry s = stack[--sp];
-          if (!(s.d2 < cut())) continue;
-          const ObbNode& nd = nodes[s.node];
-          if (cell[s.node] == s.node) {
-            add(s.node, std::max(0.0, std::max(s.d2, obb_gap(cb, nd))));
-            continue;
-          }
-          int32_t c0 = nd.child, c1 = nd.child + 1;
-          double d0 = std::sqrt(nodes[c0].dist2(cb.c)) - rho;
-          double d1 = std::sqrt(nodes[c1].dist2(cb.c)) - rho;
-          if (d1 < d0) {
-            std::swap(d0, d1);
-            std::swap(c0, c1);
-          }
-          if (d1 < cut()) stack[sp++] = StackEntry{c1, d1};
-          if (d0 < cut()) stack[sp++] = StackEntry{c0, d0};
-        }
-      }
-      cnt[ci] = n;
-    }
-  });
-  off.assign(nn + 1, 0);
-  clear.assign(nn, 0.0f);
-  for (int64_t ci = 0; ci < nc; ++ci) off[cells[ci] + 1] = std::min(cnt[ci], NBR_K);
-  for (int64_t i = 0; i < nn; ++i) off[i + 1] += off[i];
-  ent.resize(off[nn]);
-  for (int64_t ci = 0; ci < nc; ++ci) {
-    const std::pair<double, int32_t>* heap = &best[static_cast<size_t>(ci) * (NBR_K + 1)];
-    const int32_t C = cells[ci];
-    const int m = std::min(cnt[ci], NBR_K);
-    for (int j = 0; j < m; ++j)
-      ent[off[C] + j] = NbrEntry{heap[j].second, float_below(heap[j].first)};
-    // every cell not listed has a gap >= the (K+1)-th (or was pruned at a cut >= it)
-    clear[C] = cnt[ci] == NBR_K + 1 ? float_below(heap[NBR_K].first) : INFINITY;
-  }
-  ent.shrink_to_fit();
-}
-
-// ---------------------------------------------------------------------------------------------
 // Covariance (principal-direction) tree: each node has its own frame (origin at the centroid of
 // its things' vertices, x along the largest eigenvector of their covariance), an oriented box
 // in that frame over all vertices, and splits by the sign of the local x of the sort points.
@@ -854,49 +682,15 @@ class CovarianceTree : public IndexImpl<CovarianceTree<Things>, Things> {
     things_.build(in, perm_);
     std::vector<int64_t>().swap(perm_);
     link_binary(nodes_, in.n, parent_, leaf_of_);
-    build_neighbourhoods(nodes_, parent_, opt.threads, cell_, nbr_off_, nbr_, clear_);
   }
   std::vector<int32_t> parent_, leaf_of_;
-  std::vector<int32_t> cell_;     // per node: its cell (-1 above cell level)
-  std::vector<int32_t> nbr_off_;  // per node: first entry of its neighbourhood (cells only)
-  std::vector<NbrEntry> nbr_;     // neighbour cells sorted by gap
-  std::vector<float> clear_;      // per cell: gap bound of every cell not listed
-  mutable std::atomic<int64_t> n_certified_{0}, n_fallback_{0};
-
   void search(const double* p, Hit& hit) const { search_binary(nodes_, things_, p, hit); }
-  // Hinted search: the neighbourhood of the seed's leaf, then the certificate (see
-  // build_neighbourhoods); when it fails, the full bottom-up search with the bound found.
-  bool search_from(const double* p, Hit& hit) const {
-#ifdef SPATIAL_NO_CERT
+  void search_from(const double* p, Hit& hit) const {
     search_binary_from(nodes_, parent_, leaf_of_, things_, p, hit);
-    return false;
-#endif
-    const int32_t L = cell_[leaf_of_[hit.slot]];
-    const double e = std::sqrt(nodes_[L].dist2(p));
-    const int32_t end = nbr_off_[L + 1];
-    for (int32_t k = nbr_off_[L]; k < end; ++k) {
-      const NbrEntry& ne = nbr_[k];
-      const double lb = static_cast<double>(ne.gap) - e;
-      if (lb > 0.0 && lb * lb >= hit.d2) break;  // sorted by gap: the rest is no closer
-      search_binary(nodes_, things_, p, hit, ne.node);
-    }
-    const double margin = static_cast<double>(clear_[L]) - e;
-    if (margin > 0.0 && margin * margin >= hit.d2 * (1.0 + 1e-12)) return true;
-    search_binary_from(nodes_, parent_, leaf_of_, things_, p, hit);
-    return false;
-  }
-  void count_hints(int64_t certified, int64_t fallback) const {
-    n_certified_ += certified;
-    n_fallback_ += fallback;
-  }
-  HintCounters hint_counters() const override {
-    return HintCounters{n_certified_.load(), n_fallback_.load()};
   }
   size_t nbytes() const override {
     return things_.nbytes() + nodes_.capacity() * sizeof(ObbNode) +
-           (parent_.capacity() + leaf_of_.capacity() + cell_.capacity() + nbr_off_.capacity()) *
-               sizeof(int32_t) +
-           nbr_.capacity() * sizeof(NbrEntry) + clear_.capacity() * sizeof(float);
+           (parent_.capacity() + leaf_of_.capacity()) * sizeof(int32_t);
   }
   Stats stats() const override { return Stats{static_cast<int64_t>(nodes_.size()), depth_}; }
 

@@ -185,3 +185,23 @@ def test_cli_module(tmp_path):
     assert (tmp_path / "o" / "ct_mesh.ply").exists() and (tmp_path / "o" / "ct.json").exists()
     with pytest.raises(SystemExit):
         parser.parse_args([str(tmp_path / "m.stl"), "--out", "o", "--seed-point", "1,2"])
+
+
+def test_phantom_ct_volume(tmp_path):
+    """The phantom's CT: its -400 HU iso-surface is the phantom airway wall."""
+    from pipeline.phantom.anatomy import make_airway
+    from pipeline.phantom.config import AirwayConfig, CtVolumeConfig
+    from pipeline.phantom.ct_volume import make_ct
+    from pipeline.spatial import CovarianceTree
+
+    a = make_airway(AirwayConfig(bifurcation=True, target_triangles=20_000), 0)
+    make_ct(a, CtVolumeConfig(voxel_mm=1.0), 0).save(tmp_path / "ct.nii.gz")
+    res = run(CtConfig(), source=tmp_path / "ct.nii.gz", out_dir=tmp_path / "out")
+    V, F, N = _read_ply(res.mesh)
+    q = CovarianceTree(a.vertices_mm, a.faces).closest_points(V)
+    on_wall = q.distances < 0.3
+    assert np.median(q.distances) < 0.1
+    assert on_wall.mean() > 0.9  # the rest: the CT lumen's closed ends, which the open mesh lacks
+    tri = a.vertices_mm[a.faces[q.faces[on_wall]]]
+    n_ref = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # the phantom's normals point into the lumen
+    assert np.mean(np.sum(N[on_wall] * n_ref, axis=1) > 0) > 0.99
