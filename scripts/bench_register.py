@@ -113,7 +113,7 @@ def main() -> int:
             "trial": trial, "area_fraction": frac, "true_scale": float(np.cbrt(np.linalg.det(sv.invert_similarity(A)[:3, :3]))),
             "ours": {"max_err_mm": err(reg.T_ct_from_cloud), "success_flag": reg.success, "confidence": reg.confidence,
                      "wall_s": time.perf_counter() - w0, "cpu_s": time.process_time() - c0,
-                     "fine_s": reg.timings["fine"], "failure_reason": reg.failure_reason, "scale": reg.scale,
+                     "fine_s": reg.timings["fine"], "fine_cpu_s": reg.timings["fine_cpu"], "failure_reason": reg.failure_reason, "scale": reg.scale,
                      "rms_mm": reg.rms_mm, "inlier_fraction": reg.inlier_fraction},
         }
         if trial < n_o3d:
@@ -151,6 +151,9 @@ def main() -> int:
                 cpu_median_s=float(np.median([r[key]["cpu_s"] for r in rows])),
                 fine_median_s=float(np.median([r[key]["fine_s"] for r in rows])),
                 fine_max_s=float(np.max([r[key]["fine_s"] for r in rows])),
+                fine_cpu_median_s=float(np.median([r[key]["fine_cpu_s"] for r in rows])),
+                fine_cpu_max_s=float(np.max([r[key]["fine_cpu_s"] for r in rows])),
+                cpu_max_s=float(np.max([r[key]["cpu_s"] for r in rows])),
             )
         else:
             out["fitness_median"] = float(np.median([r[key]["fitness"] for r in sel]))
@@ -167,7 +170,8 @@ def main() -> int:
         r = results[k]
         note = (f"failures {r['failures']}, flagged {r['flagged_failures']}, unflagged {r['unflagged_failures']}, "
                 f"false alarms {r['false_alarms']}; fine stage median {r['fine_median_s']:.2f} s max {r['fine_max_s']:.2f} s; "
-                f"CPU median {r['cpu_median_s']:.2f} s") if k == "ours" else \
+                f"fine CPU median {r['fine_cpu_median_s']:.2f} s max {r['fine_cpu_max_s']:.2f} s; "
+                f"CPU median {r['cpu_median_s']:.2f} s max {r['cpu_max_s']:.2f} s") if k == "ours" else \
             f"fitness median {r['fitness_median']:.2f}; fitness ~1 on a failed result: {r['fitness_1_but_failed']}"
         name = "endorecon (auto init)" if k == "ours" else f"Open3D ICP+scale ({k[7:]})"
         print(f"{name:34s} {r['trials']:6d} {100 * r['success_rate']:7.0f}% {r['wall_median_s']:9.2f} {r['wall_p95_s']:7.2f} {r['wall_max_s']:7.2f}  {note}")

@@ -52,7 +52,8 @@ class Registration:
     history: list[dict] = field(default_factory=list)
     """Per-iteration records of the refine and fine stages."""
     timings: dict = field(default_factory=dict)
-    """Seconds per stage: 'init', 'coarse', 'refine', 'fine', 'total'."""
+    """Wall seconds per stage: 'init', 'coarse', 'refine', 'fine', 'total'; 'fine_cpu' = process
+    CPU seconds of the fine stage (all threads)."""
     candidates: int = 0
     """Number of initial candidates of the automatic initialisation."""
     relative_rms: float = float("nan")
@@ -223,6 +224,7 @@ def register_points(
 
     # fine stage: robust threshold, warm-started closest points, then full resolution
     t0 = time.perf_counter()
+    c0 = time.process_time()
     fine_opts = IcpOptions(
         iterations=cfg.max_iterations,
         metric=cfg.method,
@@ -256,6 +258,7 @@ def register_points(
             converged, reason = False, full.reason
         fine = full
     timings["fine"] = time.perf_counter() - t0
+    timings["fine_cpu"] = time.process_time() - c0
     timings["total"] = time.perf_counter() - t_start
 
     # assessment

@@ -117,13 +117,15 @@ class _SpatialIndex:
     """Common interface of the five strategies (see the module docstring)."""
 
     _kind: ClassVar[str] = ""
+    #: default ``leaf_size`` of the strategy (measured; see .notes/spatial.md)
+    default_leaf_size: ClassVar[int] = 8
 
     def __init__(
         self,
         vertices,
         faces,
         *,
-        leaf_size: int = 8,
+        leaf_size: Optional[int] = None,
         min_diag: float = 0.0,
         threads: Optional[int] = None,
     ):
@@ -132,7 +134,8 @@ class _SpatialIndex:
         Args:
             vertices: (V, 3) real coordinates (any unit; results are in the same unit).
             faces: (F, 3) integer vertex indices.
-            leaf_size: trees only: a node with at most this many triangles is a leaf.
+            leaf_size: trees only: a node with at most this many triangles is a leaf (None:
+                the strategy's ``default_leaf_size``, 8; 12 for the CovarianceTree).
             min_diag: trees only: a node whose box diagonal is at most this is a leaf (0: off).
             threads: build threads (None: all cores).
 
@@ -150,7 +153,7 @@ class _SpatialIndex:
         cls,
         points,
         *,
-        leaf_size: int = 8,
+        leaf_size: Optional[int] = None,
         min_diag: float = 0.0,
         threads: Optional[int] = None,
     ):
@@ -162,8 +165,10 @@ class _SpatialIndex:
         self._from_points = True
         return self
 
-    @staticmethod
-    def _opts(leaf_size, min_diag, threads):
+    @classmethod
+    def _opts(cls, leaf_size, min_diag, threads):
+        if leaf_size is None:
+            leaf_size = cls.default_leaf_size
         if isinstance(leaf_size, bool) or not isinstance(leaf_size, (int, np.integer)) or leaf_size < 1:
             raise ValueError(f"leaf_size must be a positive integer, got {leaf_size!r}")
         min_diag = float(min_diag)
@@ -292,6 +297,9 @@ class CovarianceTree(_SpatialIndex):
     """
 
     _kind = "covtree"
+    # 12, not 8: the same query speed (the plane and disc filters make the extra triangle
+    # tests cheap), a faster build and less memory
+    default_leaf_size = 12
 
 
 STRATEGIES = {

@@ -21,7 +21,7 @@ def test_random_similarities_on_phantom(phantom_scene):
     """Partial camera-visible stretches, noise, 20 % outliers, any pose and scale 0.1..10."""
     results = []
     for trial in range(10):
-        p = make_problem(phantom_scene.tube, 1000 + trial, n_points=8000)
+        p = make_problem(phantom_scene.tube, 1000 + trial, n_points=5000)
         reg = _run(phantom_scene, p)
         err = max_error_mm(reg.T_ct_from_cloud, p)
         results.append((err, reg.success))
