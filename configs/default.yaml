@@ -12,6 +12,148 @@ run:
 phantom:
   # Random seed; the same seed gives the same phantom bit for bit.
   seed: 0
+  # Procedural anatomy (ignored when a mesh is given).
+  airway:
+    # Centreline length of the tube (parent + child for a bifurcation), mm.
+    length_mm: 120.0
+    # Nominal lumen radius at the entry, mm.
+    entry_radius_mm: 9.0
+    # Nominal lumen radius at the deep end, mm.
+    deep_radius_mm: 6.0
+    # Relative amplitude of the smooth radius variation along the tube (0..0.5).
+    radius_variation: 0.12
+    # Relative amplitude of the elliptic cross-section (0 = circular).
+    ellipticity: 0.1
+    # Relative amplitude of the low-order angular bumps of the cross-section.
+    bump_amplitude: 0.04
+    # Height of the cartilage-like ridges (0 = none), mm.
+    ring_amplitude_mm: 0.15
+    # Spacing of the cartilage-like ridges, mm.
+    ring_spacing_mm: 4.0
+    # Lateral displacement of the deep end from the straight line (the bend), mm.
+    bend_mm: 25.0
+    # Split into two child branches (carina) at ``bifurcation_at`` of the length.
+    bifurcation: false
+    # Fraction of the length at which the tube bifurcates (0..1).
+    bifurcation_at: 0.65
+    # Angle between the two child branches, degrees.
+    bifurcation_angle_deg: 70.0
+    # Smooth-union blend radius at the carina, mm.
+    bifurcation_blend_mm: 2.0
+    # Approximate number of triangles of the mesh (registration tests use ~300k).
+    target_triangles: 60000
+    # Arc-length step of the output centreline, mm.
+    centerline_step_mm: 0.5
+  # Camera path.
+  path:
+    # Optional camera path: .npy or text (M,3) points in mm, entry first ('' = the centreline).
+    path_file: ''
+    # Arc length along the path where the first frame is taken, mm.
+    start_mm: 10.0
+    # Arc length travelled from the first to the last frame (0 = to the end minus ``end_margin_mm``), mm.
+    length_mm: 30.0
+    # Distance kept from the deep end of the path, mm.
+    end_margin_mm: 25.0
+    # Amplitude of the smooth lateral offset from the centreline, fraction of the local radius.
+    lateral_offset: 0.25
+    # Wavelength of the lateral offset along the path, mm.
+    offset_wavelength_mm: 40.0
+    # The optical axis points at the path point this far ahead (looks roughly forward), mm.
+    look_ahead_mm: 12.0
+    # Amplitude of the smooth deviation of the viewing direction from forward, degrees.
+    view_wander_deg: 6.0
+    # Amplitude of the smooth roll about the optical axis, degrees.
+    roll_deg: 20.0
+    # Standard deviation of the per-frame position jitter (hand tremor), mm.
+    jitter_mm: 0.02
+    # Standard deviation of the per-frame rotation jitter, degrees.
+    jitter_deg: 0.15
+  # Camera, light and sensor.
+  endoscope:
+    # Number of frames rendered along the path.
+    frames: 60
+    # Image width, px.
+    width: 320
+    # Image height, px.
+    height: 256
+    # Camera model: 'PINHOLE' or 'OPENCV_FISHEYE' (equidistant with k1..k4).
+    model: PINHOLE
+    # Field of view across the circular field of view (edge to edge through the centre), degrees.
+    fov_deg: 100.0
+    # OpenCV fisheye distortion k1..k4 (used when ``model`` is OPENCV_FISHEYE).
+    fisheye_k: [-0.02, 0.004, -0.001, 0.0]
+    # Radius of the circular field of view as a fraction of half the shorter image side (> 1 clips the circle).
+    fov_circle_fraction: 0.98
+    # Frame rate of ``video.mp4``, frames/s.
+    fps: 25.0
+    # Light intensity at 10 mm (before exposure), relative.
+    light_power: 1.0
+    # Softening distance of the 1/r^2 falloff: I / (r^2 + offset^2), mm.
+    light_falloff_offset_mm: 1.0
+    # Scale each frame so that its bright percentile reaches ``exposure_target`` (as endoscopes do).
+    auto_exposure: true
+    # Target value (0..1) of the 98th percentile of the brightest channel under auto exposure (linear).
+    exposure_target: 0.85
+    # Ambient light level (0..1).
+    ambient: 0.02
+    # Specular highlight strength (Blinn-Phong, 0 = none).
+    specular: 0.25
+    # Blinn-Phong exponent of the specular highlights.
+    shininess: 40.0
+    # Brightness loss at the edge of the circular field of view (0..1).
+    vignetting: 0.35
+    # Sensor noise standard deviation (0..1 of full scale).
+    noise_sigma: 0.01
+    # Display gamma applied to linear intensity.
+    gamma: 2.2
+  # Mucosa texture.
+  texture:
+    # Mean albedo of the mucosa (linear RGB, 0..1).
+    base_rgb: [0.75, 0.24, 0.17]
+    # Size of the large blotches, mm.
+    blotch_scale_mm: 6.0
+    # Relative albedo variation of the blotches.
+    blotch_strength: 0.35
+    # Size of the medium detail, mm.
+    detail_scale_mm: 1.2
+    # Relative albedo variation of the medium detail.
+    detail_strength: 0.3
+    # Size of the fine speckle, mm.
+    speckle_scale_mm: 0.35
+    # Relative albedo variation of the fine speckle.
+    speckle_strength: 0.18
+    # Spacing of the vessel-like lines, mm.
+    vessel_scale_mm: 4.0
+    # Relative width of the vessel lines (fraction of the noise range).
+    vessel_width: 0.06
+    # Darkening/reddening of the vessels (0..1).
+    vessel_strength: 0.45
+  # CT volume.
+  ct:
+    # Isotropic voxel size, mm.
+    voxel_mm: 0.5
+    # Soft tissue around the airway: the body surface is this far from the wall, mm.
+    body_thickness_mm: 12.0
+    # Air outside the body included in the volume, mm.
+    air_margin_mm: 4.0
+    # Air, HU.
+    air_hu: -1000.0
+    # Soft tissue, HU.
+    tissue_hu: 40.0
+    # Bone (cartilage-like rings / a rod behind the airway), HU.
+    bone_hu: 700.0
+    # Bone sits this far from the airway wall inside the tissue, mm.
+    bone_depth_mm: 4.0
+    # Thickness of the bone layer, mm.
+    bone_thickness_mm: 2.0
+    # Partial-volume ramp: HU rises linearly from -400 at the wall to tissue over this distance, mm.
+    transition_mm: 0.75
+    # Standard deviation of the image noise, HU.
+    noise_hu: 15.0
+  # Write ``video.mp4`` (H.264 via imageio-ffmpeg) besides ``frames/``.
+  write_video: true
+  # Write ``ct.nii.gz`` (the slowest output; tests of the video alone turn it off).
+  write_ct: true
 # Stage 1: keyframes, masks, undistortion.
 frames:
   # Target number of keyframes (0 = keep every frame that passes the sharpness test).
@@ -28,9 +170,13 @@ frames:
   # Drop frames that moved less than this mean absolute difference (grey levels of a 64 px
   # thumbnail) since the previous kept frame: a stationary scope adds nothing.
   min_motion_px: 0.15
-  # Names of frames read from a video (``index`` = 0-based frame number in the file);
+  # Names of frames read from a video (``index`` = 0-based frame number in the file; the
+  # phantom names its frames the same way);
   # frames read from a folder keep their file stem.
-  name_format: frame_{index:06d}
+  name_format: '{index:05d}'
+  # When undistorting, lower the focal length so that the whole field of view stays in the
+  # frame (a fisheye's periphery would be cut off at the original focal length).
+  undistort_keep_fov: true
   # Detect the circular field of view (dark border) when no mask image is given.
   detect_fov: true
   # Grey level (0..255) below which a border-connected pixel of the mean frame is outside
@@ -84,14 +230,145 @@ sfm:
 dense:
   # 'auto' (COLMAP PatchMatch where pycolmap has CUDA, else torch plane sweep), 'colmap' or 'torch'.
   backend: auto
+  # 'quality' uses the values below as they are; 'fast' replaces those left at their
+  # defaults by half the resolution, half the hypotheses and a 3x3 NCC window (~6x faster).
+  preset: quality
+  # Longer side of the images the plane sweep works on (pixels).
+  max_image_size_px: 320
+  # Inverse-depth planes of the coarse sweep (at ``coarse_scale`` resolution).
+  num_hypotheses: 64
+  # Resolution of the coarse plane sweep relative to the working size (1 = single level).
+  coarse_scale: 0.5
+  # Per-pixel inverse-depth hypotheses of the refinement sweep (0 = no refinement).
+  num_refine_hypotheses: 8
+  # Half-width of the refinement sweep in coarse inverse-depth steps.
+  refine_range_steps: 2.0
+  # Source views per reference view (chosen by co-visibility and baseline).
+  num_sources: 4
+  # Of the source views, this many are the widest-baseline views that still share a quarter
+  # of the best pair's sparse points (far surface down the tube needs long baselines).
+  num_wide_sources: 2
+  # Neighbouring depth maps checked for geometric consistency (chosen like the sources).
+  num_consistency_views: 10
+  # Costs averaged per pixel over this many best source views (occlusion robustness).
+  num_best_sources: 2
+  # Side of the NCC window (odd, pixels of the working resolution).
+  ncc_window_px: 5
+  # Source views seeing the shared sparse points under a smaller angle are not chosen.
+  min_tri_angle_deg: 1.0
+  # Widen the sparse-point inverse-depth range of each view by this fraction on each side.
+  depth_margin: 0.3
+  # Drop depths whose aggregated NCC is below this (0..1).
+  min_ncc: 0.5
+  # Drop pixels whose grey standard deviation in the NCC window is below this (0..255).
+  min_texture: 1.5
+  # Keep a depth only when at least this many neighbouring depth maps agree with it.
+  min_consistent_views: 2
+  # Geometric consistency: largest forward-backward reprojection error (working pixels).
+  max_reproj_error_px: 1.0
+  # Geometric consistency: largest relative depth difference.
+  max_rel_depth_diff: 0.025
+  # Voxel of the fused cloud in SfM units (0 = automatic: one working pixel at the median
+  # depth).
+  voxel_size: 0.0
+  # Statistical outlier removal: neighbours per point (0 = off).
+  outlier_neighbors: 12
+  # Statistical outlier removal: a point whose mean distance to its neighbours exceeds this
+  # multiple of the neighbours' own (median) mean distance is removed (relative to the local
+  # density, so the sparser far wall of a tube is kept).
+  outlier_std_ratio: 2.0
+  # Octree depth of the screened Poisson surface (0 = no surface).
+  poisson_depth: 8
+  # Remove the Poisson vertices of lowest density, this fraction of them (0..1).
+  poisson_trim_quantile: 0.1
+  # torch / Open3D threads.
+  num_threads: 2
+  # torch device for the plane sweep: 'auto' (CUDA when available), 'cpu' or 'cuda'.
+  device: auto
 # Stage 4: the CT target.
 ct:
   # Units of a mesh input: 'mm', 'cm' or 'm' (volumes carry their own spacing in mm).
   units: mm
+  # Iso-value (Hounsfield units) of the airway wall in a CT volume: air is below it.
+  threshold_hu: -400.0
+  # 'auto': a volume whose values are all >= 0 is taken as stored HU + 1024 (common for
+  # unsigned scanners) and the threshold is shifted, with a warning; 'none': use values as HU.
+  hu_offset: auto
+  # Physical point (x, y, z in mm, the image's frame) inside the airway; None = choose the
+  # largest air region that is not the outside of the body.
+  seed_point_mm: null
+  # Smallest air component (voxels) accepted as the airway.
+  min_air_voxels: 50
+  # Taubin smoothing iterations of the extracted surface (0 = none; volume input only).
+  smoothing_iterations: 10
+  # Decimate the extracted or loaded surface to about this many triangles (0 = keep).
+  target_triangles: 0
+  # Refuse a mesh whose fraction of non-manifold edges (shared by > 2 faces) exceeds this.
+  max_nonmanifold_fraction: 0.05
+  # Rays cast per connected component to decide which side is the lumen.
+  orient_rays: 400
 # Stage 5: similarity ICP to CT.
 register:
-  # Maximum fine ICP iterations.
+  # Maximum fine ICP iterations (on the fine subsample; a few full-resolution ones follow).
   max_iterations: 100
+  # Error metric of the refine and fine stages: 'point_to_plane' or 'point_to_point' (the
+  # coarse search always uses point-to-point, whose basin is wider).
+  method: point_to_plane
+  # Estimate the scale (similarity ICP); False keeps the initial scale (rigid ICP).
+  estimate_scale: true
+  # Smallest admissible scale (CT mm per cloud unit); a result outside the range fails.
+  min_scale: 0.0001
+  # Largest admissible scale (CT mm per cloud unit).
+  max_scale: 10000.0
+  # Candidate placements of the cloud's centre on the CT surface (farthest-point samples).
+  positions: 16
+  # Rotations about the cloud's main axis tried at each placement (for each axis direction).
+  roll_samples: 4
+  # Extra rotations, spread uniformly over SO(3), tried at each placement.
+  so3_samples: 6
+  # Multipliers of the thickness-based scale estimate tried at each placement.
+  scale_factors: [0.8, 1.0, 1.25]
+  # Cloud points used by the first coarse round (random subsample).
+  coarse_points: 300
+  # Point-to-point ICP iterations of the first coarse round (every candidate).
+  coarse_iterations: 6
+  # Candidates kept after the first coarse round for the second.
+  coarse_keep: 12
+  # Cloud points of the second coarse round.
+  coarse2_points: 1000
+  # ICP iterations of the second coarse round.
+  coarse2_iterations: 12
+  # Distinct candidates refined before the fine stage (the runner-up gives the margin).
+  refine_candidates: 3
+  # Cloud points of the refine stage.
+  refine_points: 3000
+  # ICP iterations of the refine stage.
+  refine_iterations: 25
+  # Fraction of matches (smallest distances) kept by the coarse and refine stages.
+  trim_fraction: 0.7
+  # Cloud points of the fine stage before the full-resolution iterations (0 = all).
+  fine_points: 20000
+  # Full-resolution iterations after the fine stage converged on its subsample.
+  full_iterations: 3
+  # Inlier threshold in robust standard deviations of the core residuals.
+  inlier_sigma: 3.0
+  # Hard cap on the match distance in CT mm (0 = no cap).
+  max_distance_mm: 0.0
+  # Convergence: rotation change of one iteration below this (degrees) ...
+  rotation_tol_deg: 0.001
+  # ... and the motion of the cloud's points below this fraction of its RMS radius.
+  translation_tol: 1.0e-05
+  # Threads of the closest-point queries (0 = all cores).
+  threads: 0
+  # Random seed of subsampling and SO(3) samples (results are deterministic).
+  seed: 0
+  # A result with fewer inliers than this fraction of the cloud fails.
+  min_inlier_fraction: 0.5
+  # A result whose inlier RMS exceeds this fraction of the cloud's RMS radius fails.
+  max_relative_rms: 0.02
+  # A result whose trimmed residual is not at least this fraction better than the best
+  # distinct alternative fails (ambiguous fit, e.g. a featureless tube).
+  min_margin: 0.1
 # Stage 6: error maps and report.
 report:
   # Distances are capped at this value (mm) in coverage maps and colour scales.
@@ -100,11 +377,13 @@ report:
   inlier_threshold_mm: 2.0
   # A CT vertex with a reconstruction point within this distance (mm) counts as covered.
   coverage_threshold_mm: 2.0
+  # Signed distances are coloured over [-r, r] (mm); 0 = auto: p95 of |d| up to 0.5 mm, <= max_distance_mm.
+  signed_color_range_mm: 0.0
   # Width (mm) of the signed-distance histogram bins over [-max_distance_mm, max_distance_mm].
   histogram_bin_mm: 0.1
   # The CT mesh and the surface are decimated to at most this many triangles in report.html.
   html_max_faces: 100000
-  # The cloud is subsampled (uniformly at random, fixed seed) to at most this many points in report.html.
+  # The cloud is subsampled (uniformly at random, seed 0) to at most this many points in report.html.
   html_max_points: 50000
   # Number of viewpoints rendered off-screen for the PNG distance colour maps.
   png_views: 3
@@ -114,5 +393,3 @@ report:
   png_max_faces: 20000
   # The cloud is subsampled to at most this many points for the PNG renderings.
   png_max_points: 30000
-  # Seed of the subsampling, so reports of the same inputs are identical.
-  seed: 0

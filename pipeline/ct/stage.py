@@ -50,7 +50,7 @@ def check_units(extent_mm: np.ndarray, units: str, name: str) -> list[str]:
         raise InputError(f"{name}: the mesh spans only {size:.3g} mm with --units {units}; looks like {factor}")
     if size > _MAX_PLAUSIBLE_MM:
         raise InputError(f"{name}: the mesh spans {size:.4g} mm with --units {units}; too large for an airway: "
-                         "looks like millimetres or micrometres read with a larger unit; pass --units mm")
+                         "looks like a smaller unit read with a larger one; pass --units cm or --units mm")
     if size < _SMALL_MM:
         return [f"{name}: spans only {size:.3g} mm with --units {units}; if this is a whole airway it looks like centimetres (pass --units cm)"]
     if size > _LARGE_MM:
@@ -96,11 +96,14 @@ def run(cfg: CtConfig, *, source: Path | list[Path], out_dir: Path) -> CtResult:
         if len(sources) != 1:
             raise InputError("pass one CT volume (file or DICOM folder), or one or more mesh files, not a mix")
         img = read_volume(sources[0])
-        V, F, info, warnings = extract_airway(
-            img, threshold_hu=cfg.threshold_hu, hu_offset=cfg.hu_offset, seed_point_mm=cfg.seed_point_mm,
-            min_air_voxels=cfg.min_air_voxels, smoothing_iterations=cfg.smoothing_iterations,
-            target_triangles=cfg.target_triangles,
-        )
+        try:
+            V, F, info, warnings = extract_airway(
+                img, threshold_hu=cfg.threshold_hu, hu_offset=cfg.hu_offset, seed_point_mm=cfg.seed_point_mm,
+                min_air_voxels=cfg.min_air_voxels, smoothing_iterations=cfg.smoothing_iterations,
+                target_triangles=cfg.target_triangles,
+            )
+        except InputError as exc:  # name the file the problem is in
+            raise InputError(f"CT volume {sources[0]}: {exc}") from exc
         V, F, cinfo = clean_mesh(V, F, max_nonmanifold_fraction=cfg.max_nonmanifold_fraction, name=name, orient=False)
         F, flipped = orient_into_air(img, V, F, info["threshold"], cinfo.pop("labels"))
         cinfo["flipped_components"] = flipped

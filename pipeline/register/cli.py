@@ -34,4 +34,4 @@ def main(args: argparse.Namespace, cfg: "pipeline.config.Config") -> int:
     if args.rigid:
         c.estimate_scale = False
     res = run(c, cloud=args.cloud, ct_mesh=args.ct, out_dir=args.out, init=args.init, landmarks=args.landmarks)
-    return 0 if res.success else 1
+    return 0 if res.success else 3  # results written; the registration is flagged as failed

@@ -75,13 +75,15 @@ std::unique_ptr<spatial::Index> build_mesh(const std::string& kind, Points verti
   in.K = 3;
   in.verts.resize(static_cast<size_t>(nf) * 9);
   in.sort.resize(static_cast<size_t>(nf) * 3);
-  for (int64_t t = 0; t < nf; ++t)
-    for (int k = 0; k < 3; ++k)
-      for (int i = 0; i < 3; ++i) in.verts[9 * t + 3 * k + i] = V[3 * F[3 * t + k] + i];
-  for (int64_t t = 0; t < nf; ++t)
-    for (int i = 0; i < 3; ++i)
-      in.sort[3 * t + i] =
-          (in.verts[9 * t + i] + in.verts[9 * t + 3 + i] + in.verts[9 * t + 6 + i]) / 3.0;
+  spatial::parallel_for(nf, threads, 16384, [&](int64_t begin, int64_t end) {
+    for (int64_t t = begin; t < end; ++t) {
+      for (int k = 0; k < 3; ++k)
+        for (int i = 0; i < 3; ++i) in.verts[9 * t + 3 * k + i] = V[3 * F[3 * t + k] + i];
+      for (int i = 0; i < 3; ++i)
+        in.sort[3 * t + i] =
+            (in.verts[9 * t + i] + in.verts[9 * t + 3 + i] + in.verts[9 * t + 6 + i]) / 3.0;
+    }
+  });
   return spatial::make_index<spatial::TriangleThings>(kind, in, opt);
 }
 

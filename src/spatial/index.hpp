@@ -667,8 +667,10 @@ class CovarianceTree : public IndexImpl<CovarianceTree<Things>, Things> {
     // Records (the things' vertices relative to g, for accuracy far from the origin) are
     // partitioned in place with the permutation, so every pass reads memory sequentially.
     recs_.resize(static_cast<size_t>(nv) * 3);
-    for (int64_t j = 0; j < nv; ++j)
-      for (int i = 0; i < 3; ++i) recs_[3 * j + i] = in.verts[3 * j + i] - g_[i];
+    parallel_for(nv, opt.threads, 65536, [&](int64_t begin, int64_t end) {
+      for (int64_t j = begin; j < end; ++j)
+        for (int i = 0; i < 3; ++i) recs_[3 * j + i] = in.verts[3 * j + i] - g_[i];
+    });
     perm_.resize(in.n);
     std::iota(perm_.begin(), perm_.end(), int64_t(0));
     keys_.resize(in.n);
@@ -679,7 +681,7 @@ class CovarianceTree : public IndexImpl<CovarianceTree<Things>, Things> {
     nodes_.shrink_to_fit();
     std::vector<double>().swap(recs_);
     std::vector<double>().swap(keys_);
-    things_.build(in, perm_);
+    things_.build(in, perm_, opt.threads);
     std::vector<int64_t>().swap(perm_);
     link_binary(nodes_, in.n, parent_, leaf_of_);
   }
@@ -757,11 +759,16 @@ class CovarianceTree : public IndexImpl<CovarianceTree<Things>, Things> {
       if (may_split) {
         kx *= inv_k;  // local x of the centroid (the frame is affine)
         keys_[t] = kx;
-        double* side = kx < 0.0 ? mneg : mpos;
-        r = rec(t);
-        for (int k = 0; k < K_; ++k, r += 3) add_moments(side, r);
+        if (kx < 0.0) {
+          r = rec(t);
+          for (int k = 0; k < K_; ++k, r += 3) add_moments(mneg, r);
+        }
       }
     }
+    // The other side's moments by difference (they only steer the children's frames; the
+    // boxes are computed from the vertices, so rounding here cannot affect correctness).
+    if (may_split)
+      for (int k = 0; k < 9; ++k) mpos[k] = m[k] - mneg[k];
     double mid[3], diag2 = 0.0;
     for (int a = 0; a < 3; ++a) {
       mid[a] = (blo[a] + bhi[a]) / 2;

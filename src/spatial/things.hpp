@@ -9,6 +9,7 @@
 #include <vector>
 
 #include "geometry.hpp"
+#include "parallel.hpp"
 
 namespace spatial {
 
@@ -54,10 +55,12 @@ struct TriangleThings {
   std::vector<double> data;
   Slots slots;
 
-  void build(const BuildInput& in, const std::vector<int64_t>& perm) {
+  // threads: as in parallel_for (0: all cores)
+  void build(const BuildInput& in, const std::vector<int64_t>& perm, int threads = 1) {
     const int64_t n = static_cast<int64_t>(perm.size());
-    data.assign(static_cast<size_t>(n) * STRIDE, 0.0);
-    for (int64_t s = 0; s < n; ++s) {
+    data.resize(static_cast<size_t>(n) * STRIDE);
+    parallel_for(n, threads, 16384, [&](int64_t begin, int64_t end) {
+    for (int64_t s = begin; s < end; ++s) {
       double* t = &data[s * STRIDE];
       for (int k = 0; k < 3; ++k)
         for (int i = 0; i < 3; ++i) t[3 * k + i] = in.vert(perm[s], k)[i];
@@ -70,6 +73,7 @@ struct TriangleThings {
       }
       t[12] = std::sqrt(r2) * (1.0 + 1e-9);
     }
+    });
     slots.set(perm);
   }
   int64_t size() const { return static_cast<int64_t>(slots.ids.size()); }
@@ -123,7 +127,7 @@ struct PointThings {
   std::vector<double> data;  // 3 per slot
   Slots slots;
 
-  void build(const BuildInput& in, const std::vector<int64_t>& perm) {
+  void build(const BuildInput& in, const std::vector<int64_t>& perm, int = 1) {
     const int64_t n = static_cast<int64_t>(perm.size());
     data.resize(static_cast<size_t>(n) * 3);
     for (int64_t s = 0; s < n; ++s)

@@ -152,3 +152,32 @@ def test_inputs_of_other_dtypes_and_layouts():
     np.testing.assert_array_equal(res.distances, ref.distances)
     tree = KDTree(v.tolist(), f.tolist())
     np.testing.assert_array_equal(tree.closest_points(q.tolist()).distances, ref.distances)
+
+
+@pytest.mark.parametrize("offset", [0.0, 1e6])
+def test_coplanar_sheet_queries_just_above_it(strategy, offset):
+    """A flat sheet of slivers and regular triangles with queries barely above it: the plane
+    bound cannot reject any triangle there, so the in-plane disc bound (centroid, radius) does
+    the pruning; it must never reject the closest one (also far from the origin)."""
+    rng = np.random.default_rng(21)
+    n = 12
+    xs, ys = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n))
+    v = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(n * n)])
+    v[:, :2] += rng.uniform(-0.02, 0.02, (n * n, 2))
+    quads = np.array([[i * n + j, i * n + j + 1, (i + 1) * n + j + 1, (i + 1) * n + j] for i in range(n - 1) for j in range(n - 1)])
+    f = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    # slivers along a diagonal: long needles next to the sheet's triangles
+    a, b = v[0], v[-1]
+    w = len(v)
+    v = np.concatenate([v, [a + [0, 1e-7, 0], b + [0, 1e-7, 0]]])
+    f = np.concatenate([f, [[0, w, w + 1], [0, w + 1, n * n - 1]]])
+    v = v + offset
+    m = 1200  # >= 512: the Morton-ordered path
+    q = np.column_stack([rng.uniform(-0.2, 1.2, (m, 2)), rng.choice([0.0, 1e-9, 1e-4, 0.01, 0.3], m)])
+    q[:, 2] *= rng.choice([-1.0, 1.0], m)
+    q = q + offset
+    ref = closest_points_bruteforce(v, f, q)
+    tree = strategy(v, f, leaf_size=3)
+    res = tree.closest_points(q)
+    assert_valid_closest(res, v, f, q, ref.distances)
+    assert_same_answer(res, tree.closest_points(q, hint_faces=np.roll(res.faces, 7)), v, f, q)
