@@ -25,10 +25,18 @@ def make_similarity(scale: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def decompose_similarity(T: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """(scale, R, t) of a similarity 4x4 (scale = cube root of det of the linear block)."""
+    """Split ``T`` into ``(scale, rotation (3,3), translation (3,))``; scale = cube root of det.
+
+    The rotation is re-orthonormalised (nearest rotation by SVD); a non-proper matrix raises.
+    """
     A = np.asarray(T, dtype=np.float64)[:3, :3]
-    s = float(np.cbrt(np.linalg.det(A)))
-    return s, A / s, np.asarray(T, dtype=np.float64)[:3, 3].copy()
+    det = np.linalg.det(A)
+    if not np.isfinite(det) or det <= 0:
+        raise ValueError("not a proper similarity (determinant <= 0)")
+    s = det ** (1.0 / 3.0)
+    U, _, Vt = np.linalg.svd(A / s)
+    R = U @ Vt
+    return float(s), R, np.asarray(T, dtype=np.float64)[:3, 3].copy()
 
 
 def invert(T: np.ndarray) -> np.ndarray:
@@ -37,34 +45,48 @@ def invert(T: np.ndarray) -> np.ndarray:
     return make_similarity(1.0 / s, R.T, -(R.T @ t) / s)
 
 
-def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True, weights: np.ndarray | None = None) -> np.ndarray:
-    """Least-squares similarity ``T_dst_from_src`` (Umeyama 1991), optionally weighted.
+def umeyama(
+    source: np.ndarray,
+    target: np.ndarray,
+    weights: np.ndarray | None = None,
+    *,
+    with_scale: bool = True,
+    fixed_scale: float = 1.0,
+) -> np.ndarray:
+    """Weighted least-squares similarity ``T`` minimising ``sum w |s R p + t - q|^2`` (Umeyama 1991).
 
     Args:
-        src: (N,3) points; dst: (N,3) corresponding points; N >= 3 non-collinear.
-        with_scale: estimate the scale (else rigid).
-        weights: (N,) non-negative weights.
+        source: (N,3) points ``p``.
+        target: (N,3) corresponding points ``q``.
+        weights: (N,) non-negative weights (None = all 1).
+        with_scale: estimate ``s``; otherwise use ``fixed_scale``.
+
     Returns:
-        4x4 matrix with ``dst ~ T @ src``.
+        4x4 similarity. Raises ``ValueError`` on fewer than 3 weighted points or a degenerate
+        (collinear) configuration.
     """
-    src = np.asarray(src, dtype=np.float64)
-    dst = np.asarray(dst, dtype=np.float64)
-    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) < 3:
-        raise ValueError(f"umeyama needs two (N,3) arrays with N >= 3, got {src.shape} and {dst.shape}")
-    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64)
-    w = w / w.sum()
-    mu_s = w @ src
-    mu_d = w @ dst
-    xs, xd = src - mu_s, dst - mu_d
-    cov = (xd * w[:, None]).T @ xs
+    p = np.asarray(source, dtype=np.float64)
+    q = np.asarray(target, dtype=np.float64)
+    w = np.ones(len(p)) if weights is None else np.asarray(weights, dtype=np.float64)
+    wsum = w.sum()
+    if len(p) < 3 or wsum <= 0:
+        raise ValueError("need at least 3 weighted correspondences")
+    w = w / wsum
+    mp = w @ p
+    mq = w @ q
+    pc = p - mp
+    qc = q - mq
+    cov = (qc * w[:, None]).T @ pc
     U, S, Vt = np.linalg.svd(cov)
     D = np.eye(3)
     if np.linalg.det(U) * np.linalg.det(Vt) < 0:
         D[2, 2] = -1
     R = U @ D @ Vt
-    var_s = float(w @ np.sum(xs * xs, axis=1))
-    s = float(np.trace(np.diag(S) @ D) / var_s) if with_scale else 1.0
-    t = mu_d - s * R @ mu_s
+    var_p = float(w @ np.einsum("ij,ij->i", pc, pc))
+    if var_p <= 0 or S[1] <= 1e-12 * max(S[0], 1e-300):
+        raise ValueError("degenerate correspondences (points coincide or are collinear)")
+    s = float(np.sum(S * np.diag(D)) / var_p) if with_scale else fixed_scale
+    t = mq - s * R @ mp
     return make_similarity(s, R, t)
 
 

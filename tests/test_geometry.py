@@ -19,7 +19,7 @@ def test_umeyama_recovers_similarity(seed):
     est = umeyama(src, apply(T, src))
     np.testing.assert_allclose(est, T, atol=1e-9 * max(1, s))
     s2, R2, t2 = decompose_similarity(est)
-    assert s2 == pytest.approx(s) and rotation_angle_deg(R2.T @ R) < 1e-6
+    assert s2 == pytest.approx(s) and rotation_angle_deg(R2.T @ R) < 1e-5  # arccos near 1 resolves ~1e-6 deg
 
 
 def test_invert_round_trip():

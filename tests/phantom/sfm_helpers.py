@@ -8,21 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-
-def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Similarity (s, R, t) minimising sum |dst - (s R src + t)|^2 (Umeyama 1991). src, dst: (N,3)."""
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    cov = b.T @ a / len(src)
-    U, S, Vt = np.linalg.svd(cov)
-    D = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        D[2, 2] = -1
-    R = U @ D @ Vt
-    var_s = (a**2).sum() / len(src)
-    s = float(np.trace(np.diag(S) @ D) / var_s)
-    t = mu_d - s * R @ mu_s
-    return s, R, t
+from pipeline.geometry import decompose_similarity, umeyama
 
 
 def run_sfm(phantom_dir: Path, work: Path, erode_px: int = 6, seed: int = 0) -> dict[str, np.ndarray]:
@@ -135,7 +121,7 @@ def sfm_accuracy(phantom_dir: Path, work: Path, use_pipeline: bool = True) -> tu
         return len(names) / len(gt.names), float("inf"), len(names)
     src = np.array([centres[n] for n in names])
     dst = np.array([gt.T_ct_from_camera[gt.names.index(n), :3, 3] for n in names])
-    s, R, t = umeyama(src, dst)
+    s, R, t = decompose_similarity(umeyama(src, dst))
     res = dst - (s * src @ R.T + t)
     rms = float(np.sqrt((res**2).sum(1).mean()))
     return len(names) / len(gt.names), rms, len(names)
