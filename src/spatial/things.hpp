@@ -60,19 +60,19 @@ struct TriangleThings {
     const int64_t n = static_cast<int64_t>(perm.size());
     data.resize(static_cast<size_t>(n) * STRIDE);
     parallel_for(n, threads, 16384, [&](int64_t begin, int64_t end) {
-    for (int64_t s = begin; s < end; ++s) {
-      double* t = &data[s * STRIDE];
-      for (int k = 0; k < 3; ++k)
-        for (int i = 0; i < 3; ++i) t[3 * k + i] = in.vert(perm[s], k)[i];
-      triangle_normal(t, t + 3, t + 6, t + 9);
-      double g[3], r2 = 0.0;
-      centroid(t, g);
-      for (int k = 0; k < 3; ++k) {
-        const double d[3] = {t[3 * k] - g[0], t[3 * k + 1] - g[1], t[3 * k + 2] - g[2]};
-        r2 = std::max(r2, dot3(d, d));
+      for (int64_t s = begin; s < end; ++s) {
+        double* t = &data[s * STRIDE];
+        for (int k = 0; k < 3; ++k)
+          for (int i = 0; i < 3; ++i) t[3 * k + i] = in.vert(perm[s], k)[i];
+        triangle_normal(t, t + 3, t + 6, t + 9);
+        double g[3], r2 = 0.0;
+        centroid(t, g);
+        for (int k = 0; k < 3; ++k) {
+          const double d[3] = {t[3 * k] - g[0], t[3 * k + 1] - g[1], t[3 * k + 2] - g[2]};
+          r2 = std::max(r2, dot3(d, d));
+        }
+        t[12] = std::sqrt(r2) * (1.0 + 1e-9);
       }
-      t[12] = std::sqrt(r2) * (1.0 + 1e-9);
-    }
     });
     slots.set(perm);
   }
@@ -94,7 +94,6 @@ struct TriangleThings {
     // So is the one from the disc (centroid g, radius rho) in the plane that holds the triangle:
     // with s' the distance of p from the plane through g parallel to it, the in-plane offset of
     // p from the triangle is at least sqrt(|p - g|^2 - s'^2) - rho.
-#ifndef SPATIAL_NO_DISC
     {
       double g[3];
       centroid(t, g);
@@ -107,7 +106,6 @@ struct TriangleThings {
         if (s2 + off * off >= hit.d2) return;
       }
     }
-#endif
     SPATIAL_COUNT(g_full_tests);
     TriHit h;
     closest_on_triangle(p, t, t + 3, t + 6, t + 9, h);
