@@ -93,7 +93,7 @@ def load_intrinsics(path: str | Path) -> Intrinsics:
     if not path.is_file():
         raise InputError(f"intrinsics file {path} not found; pass --intrinsics calib.yaml")
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except yaml.YAMLError as exc:
         raise InputError(f"intrinsics file {path} is not valid YAML: {exc}") from exc
     if not isinstance(data, dict):

@@ -98,7 +98,7 @@ def _cleanup(tmp: Path) -> None:
 def write_text(path: str | os.PathLike, text: str) -> Path:
     """Write ``text`` atomically to ``path``."""
     with atomic_path(path) as tmp:
-        tmp.write_text(text)
+        tmp.write_text(text, encoding="utf-8")
     return Path(path)
 
 
@@ -123,7 +123,7 @@ def read_json(path: str | os.PathLike) -> Any:
     if not path.is_file():
         raise InputError(f"{path} not found")
     try:
-        return json.loads(path.read_text())
+        return json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:
         raise InputError(f"{path} is not valid JSON ({exc}); delete it and rerun the stage") from exc
 

@@ -27,7 +27,7 @@ def test_defaults_equal_dataclass_defaults():
 
 
 def test_default_yaml_in_sync_with_dataclasses():
-    assert DEFAULTS_YAML.read_text() == defaults_yaml(), "regenerate with: endorecon config --defaults > configs/default.yaml"
+    assert DEFAULTS_YAML.read_text(encoding="utf-8") == defaults_yaml(), "regenerate with: endorecon config --defaults > configs/default.yaml"
 
 
 def test_default_yaml_loads_to_defaults():

@@ -19,7 +19,7 @@ def test_atomic_write_replaces_and_leaves_no_temporaries(tmp_path):
     target = tmp_path / "a.txt"
     write_text(target, "one")
     write_text(target, "two")
-    assert target.read_text() == "two"
+    assert target.read_text(encoding="utf-8") == "two"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt"]
 
 
@@ -31,7 +31,7 @@ def test_exception_mid_write_keeps_previous_file(tmp_path):
             assert tmp.suffix == ".ply" and tmp.parent == tmp_path
             tmp.write_text("half of a new fi")
             raise RuntimeError("crash")
-    assert target.read_text() == "previous"
+    assert target.read_text(encoding="utf-8") == "previous"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cloud.ply"]
 
 
@@ -52,7 +52,7 @@ def test_killed_process_mid_write_keeps_previous_file(tmp_path):
     )
     proc = subprocess.run([sys.executable, "-c", script])
     assert proc.returncode == -9
-    assert json.loads(target.read_text()) == {"v": 1}
+    assert json.loads(target.read_text(encoding="utf-8")) == {"v": 1}
 
 
 def test_atomic_dir_swaps_only_on_success(tmp_path):
@@ -63,7 +63,7 @@ def test_atomic_dir_swaps_only_on_success(tmp_path):
         with atomic_dir(d) as tmp:
             (tmp / "x").write_text("2")
             raise ValueError
-    assert (d / "x").read_text() == "1"
+    assert (d / "x").read_text(encoding="utf-8") == "1"
     assert [p.name for p in tmp_path.iterdir()] == ["stage"]
 
 
@@ -90,7 +90,7 @@ def test_stage_done_skip_and_fingerprint_change(tmp_path):
     # state persists on disk
     again = RunFolder(tmp_path / "run")
     assert again.is_done("frames", fp, ["frames.json"])
-    state = json.loads((tmp_path / "run" / "run.json").read_text())
+    state = json.loads((tmp_path / "run" / "run.json").read_text(encoding="utf-8"))
     assert state["stages"]["frames"]["summary"] == {"selected": 3}
     assert "numpy" in state["versions"]
 
@@ -103,7 +103,7 @@ def test_failed_stage_keeps_previous_output(tmp_path):
         with rf.stage("sfm", "fp2") as ctx:
             (ctx.tmp_dir / "cameras.json").write_text("new")
             raise RuntimeError("mapping failed")
-    assert (tmp_path / "sfm" / "cameras.json").read_text() == "old"
+    assert (tmp_path / "sfm" / "cameras.json").read_text(encoding="utf-8") == "old"
     assert rf.record("sfm").status == "failed"
     assert not rf.is_done("sfm", "fp1")  # the record now says failed; rerun needed
 

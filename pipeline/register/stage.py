@@ -68,7 +68,7 @@ def load_transform(path: Path) -> np.ndarray:
     path = require_file(path, "initial transform")
     try:
         if path.suffix.lower() == ".json":
-            data = json.loads(path.read_text())
+            data = json.loads(path.read_text(encoding="utf-8"))
             if isinstance(data, dict):
                 data = data.get("T_ct_from_cloud", data.get("T"))
             T = np.asarray(data, dtype=np.float64)
@@ -95,10 +95,10 @@ def load_landmarks(path: Path) -> tuple[np.ndarray, np.ndarray]:
     path = require_file(path, "landmarks")
     try:
         if path.suffix.lower() == ".json":
-            d = json.loads(path.read_text())
+            d = json.loads(path.read_text(encoding="utf-8"))
             a, b = np.asarray(d["cloud"], float), np.asarray(d["ct"], float)
         else:
-            text = path.read_text().replace(",", " ")
+            text = path.read_text(encoding="utf-8").replace(",", " ")
             rows = [r.split() for r in text.splitlines() if r.strip() and not r.lstrip().startswith("#")]
             M = np.asarray(rows, dtype=np.float64)
             a, b = M[:, :3], M[:, 3:6]

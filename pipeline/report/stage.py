@@ -152,7 +152,7 @@ def _subsample(n: int, k: int, seed: int) -> np.ndarray:
 def _write_csv(path: Path, header: list[str], columns: list[np.ndarray], fmts: list[str]) -> Path:
     data = np.column_stack([np.asarray(c, np.float64) for c in columns]) if columns and len(columns[0]) else None
     with atomic_path(path) as tmp:
-        with open(tmp, "w") as fh:
+        with open(tmp, "w", encoding="utf-8") as fh:
             fh.write(",".join(header) + "\n")
             if data is not None:
                 np.savetxt(fh, data, fmt=fmts, delimiter=",")

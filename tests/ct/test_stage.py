@@ -54,7 +54,7 @@ def test_volume_tube_surface_radius_and_normals(tmp_path, suffix):
     assert abs(np.median(r[mid]) - expected) < 0.1
     # vertex normals point into the lumen (towards the axis)
     assert np.mean(np.sum(N[mid] * -radial[mid], axis=1) > 0) > 0.99
-    info = json.loads(res.summary.read_text())
+    info = json.loads(res.summary.read_text(encoding="utf-8"))
     assert info["source_kind"] == "volume" and info["threshold"] == -400
     assert info["n_faces"] == len(F) > 0
 
@@ -124,7 +124,7 @@ def test_mesh_units_checks(tmp_path):
     trimesh.Trimesh(V, F).export(tmp_path / "c.stl")
     res = run(CtConfig(), source=tmp_path / "c.stl", out_dir=tmp_path / "o2")
     assert any("centimetres" in w for w in res.warnings)
-    assert json.loads(res.summary.read_text())["warnings"] == res.warnings
+    assert json.loads(res.summary.read_text(encoding="utf-8"))["warnings"] == res.warnings
 
 
 def test_real_airway_patches():

@@ -64,7 +64,7 @@ def test_surface_and_summary(dense_run):
     root, res = dense_run
     mesh = o3d.io.read_triangle_mesh(str(res.surface_path))
     assert len(mesh.vertices) > 1000 and len(mesh.triangles) > 1000
-    info = json.loads(res.summary_path.read_text())
+    info = json.loads(res.summary_path.read_text(encoding="utf-8"))
     assert info["backend"] == "torch"
     assert info["num_points"] == res.num_points <= info["num_fused_points"]
     assert info["num_views"] == 20 and info["units"].startswith("sfm")

@@ -25,7 +25,7 @@ def sinus_run(tmp_path_factory):
     from pipeline.sfm import run as sfm
 
     root = tmp_path_factory.mktemp("sinus")
-    fx, fy, cx, cy = (float(v) for v in (DATA / "camera_intrinsics_per_view").read_text().split()[:4])
+    fx, fy, cx, cy = (float(v) for v in (DATA / "camera_intrinsics_per_view").read_text(encoding="utf-8").split()[:4])
     calib = root / "calib.yaml"
     calib.write_text(f"model: PINHOLE\nwidth: 1920\nheight: 1080\nfx: {fx}\nfy: {fy}\ncx: {cx}\ncy: {cy}\ndist: []\n")
     frames(FramesConfig(max_size_px=480), source=DATA, intrinsics=calib, out_dir=root / "frames",

@@ -23,9 +23,9 @@ def test_reconstruct_command_writes_all_three_stages(tmp_path):
                "--mask", str(ph / "mask.png"), "--out", str(out), "--fast", "--set", "dense.poisson_depth=6"])
     assert rc == 0
     assert len(list((out / "frames" / "images").glob("*.png"))) == 12
-    cams = json.loads((out / "sfm" / "cameras.json").read_text())
+    cams = json.loads((out / "sfm" / "cameras.json").read_text(encoding="utf-8"))
     assert cams["registered"] >= 11
-    info = json.loads((out / "dense" / "dense.json").read_text())
+    info = json.loads((out / "dense" / "dense.json").read_text(encoding="utf-8"))
     assert info["num_points"] > 1000 and info["config"]["preset"] == "fast" and info["config"]["poisson_depth"] == 6
     assert (out / "dense" / "cloud.ply").stat().st_size > 0 and (out / "dense" / "surface.ply").is_file()
 

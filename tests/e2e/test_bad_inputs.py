@@ -69,7 +69,7 @@ def test_too_few_frames(tmp_path, calib):
 
 
 def _assert_frames_kept(run_dir: Path) -> None:
-    state = json.loads((run_dir / "run.json").read_text())
+    state = json.loads((run_dir / "run.json").read_text(encoding="utf-8"))
     assert state["stages"]["frames"]["status"] == "done"
     assert (run_dir / "frames" / "frames.json").exists()
     assert state["stages"]["sfm"]["status"] == "failed"
@@ -80,7 +80,7 @@ def test_black_video_sfm_fails_and_keeps_frames(tmp_path, calib):
     proc = run_cli("reconstruct", video, "--intrinsics", calib, "--out", tmp_path / "r")
     line = one_line_error(proc)
     assert "sfm" in line or "frames" in line
-    state = json.loads((tmp_path / "r" / "run.json").read_text())
+    state = json.loads((tmp_path / "r" / "run.json").read_text(encoding="utf-8"))
     assert any(s["status"] == "failed" for s in state["stages"].values())
 
 
@@ -183,4 +183,4 @@ def test_disk_full_mid_write_keeps_finished_work(tmp_path, monkeypatch, calib):
     code = cli.main(["reconstruct", str(video), "--intrinsics", str(calib), "--out", str(out)])
     assert code == 2 and calls["n"] == 1
     assert not (out / "frames").exists()  # the half-written stage never replaced anything
-    assert json.loads((out / "run.json").read_text())["stages"]["frames"]["status"] == "failed"
+    assert json.loads((out / "run.json").read_text(encoding="utf-8"))["stages"]["frames"]["status"] == "failed"

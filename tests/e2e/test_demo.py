@@ -22,7 +22,7 @@ SMALL = ["--set", "phantom.endoscope.frames=24"]
 
 def _state(run_dir: Path) -> dict:
     try:
-        return json.loads((run_dir / "run.json").read_text())
+        return json.loads((run_dir / "run.json").read_text(encoding="utf-8"))
     except (FileNotFoundError, json.JSONDecodeError):
         return {}
 
@@ -41,14 +41,14 @@ def test_demo_outputs_and_accuracy(demo_run):
         assert state["stages"][stage]["status"] == "done", stage
     assert (demo_run / "config.yaml").exists()
     assert (demo_run / "report" / "report.html").stat().st_size > 100_000
-    reg = json.loads((demo_run / "register" / "registration.json").read_text())
+    reg = json.loads((demo_run / "register" / "registration.json").read_text(encoding="utf-8"))
     assert reg["success"] is True
-    ev = json.loads((demo_run / "evaluate" / "evaluate.json").read_text())
+    ev = json.loads((demo_run / "evaluate" / "evaluate.json").read_text(encoding="utf-8"))
     # accuracy against the phantom's ground truth (independent of the registration's own residuals)
     assert ev["camera_centre_rms_best_similarity_mm"] < 0.2
     assert ev["camera_centre_rms_mm"] < 0.5
     assert ev["median_abs_distance_to_truth_mm"] < 0.2
-    metrics = json.loads((demo_run / "report" / "metrics.json").read_text())
+    metrics = json.loads((demo_run / "report" / "metrics.json").read_text(encoding="utf-8"))
     assert "ground_truth" in metrics or "extra_ground_truth" in metrics
 
 
@@ -120,8 +120,8 @@ def test_resume_after_ctrl_c_and_kill_9(demo_run, tmp_path):
     assert all(rec["status"] == "done" for rec in st.values())
     assert not list(out.glob(".*.tmp")), "temporary folders left behind"
     # 4. the same results as the uninterrupted run
-    a = json.loads((demo_run / "evaluate" / "evaluate.json").read_text())
-    b = json.loads((out / "evaluate" / "evaluate.json").read_text())
+    a = json.loads((demo_run / "evaluate" / "evaluate.json").read_text(encoding="utf-8"))
+    b = json.loads((out / "evaluate" / "evaluate.json").read_text(encoding="utf-8"))
     assert b["frames_compared"] == a["frames_compared"]
     for key in ("camera_centre_rms_mm", "median_abs_distance_to_truth_mm", "camera_centre_rms_best_similarity_mm"):
         assert b[key] == pytest.approx(a[key], rel=0.05, abs=0.01), key
@@ -132,6 +132,6 @@ def _centres_ct(run: Path) -> np.ndarray:
     """Registered camera centres mapped into CT mm, in name order."""
     from pipeline.geometry import apply
 
-    T = np.array(json.loads((run / "register" / "registration.json").read_text())["T_ct_from_cloud"])
-    cams = json.loads((run / "sfm" / "cameras.json").read_text())["images"]
+    T = np.array(json.loads((run / "register" / "registration.json").read_text(encoding="utf-8"))["T_ct_from_cloud"])
+    cams = json.loads((run / "sfm" / "cameras.json").read_text(encoding="utf-8"))["images"]
     return apply(T, np.array([c["center"] for c in sorted(cams, key=lambda c: c["name"])]))

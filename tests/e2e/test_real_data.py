@@ -18,17 +18,17 @@ from tests.report.test_html_chromium import HIST_INSET, _is_drawn, drawn, screen
 
 def test_sinus_frames_without_ct(tmp_path):
     data = shared_path("sinus-seq35")
-    fx, fy, cx, cy = (float(v) for v in (data / "camera_intrinsics_per_view").read_text().split())
+    fx, fy, cx, cy = (float(v) for v in (data / "camera_intrinsics_per_view").read_text(encoding="utf-8").split())
     calib = tmp_path / "calib.yaml"
     calib.write_text(yaml.safe_dump({"model": "PINHOLE", "width": 1920, "height": 1080, "fx": fx, "fy": fy,
                                      "cx": cx, "cy": cy, "dist": []}))
     out = tmp_path / "run"
     proc = run_cli("run", data, "--intrinsics", calib, "--mask", data / "undistorted_mask.bmp", "--out", out, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    state = json.loads((out / "run.json").read_text())["stages"]
+    state = json.loads((out / "run.json").read_text(encoding="utf-8"))["stages"]
     assert set(state) == {"frames", "sfm", "dense", "report"}
     assert state["sfm"]["summary"]["registered"] >= 33
-    metrics = json.loads((out / "report" / "metrics.json").read_text())
+    metrics = json.loads((out / "report" / "metrics.json").read_text(encoding="utf-8"))
     assert metrics.get("mode", metrics.get("reconstruction", {}).get("mode", "reconstruction_only")) == "reconstruction_only"
     html = out / "report" / "report.html"
     assert html.stat().st_size > 100_000
@@ -50,8 +50,8 @@ def test_real_airway_phantom_registered_from_automatic_init(tmp_path):
     proc = run_cli("run", ph / "video.mp4", "--intrinsics", ph / "intrinsics.yaml", "--mask", ph / "mask.png",
                    "--ct", ph / "ct_mesh.ply", "--ground-truth", ph, "--out", out, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    ev = json.loads((out / "evaluate" / "evaluate.json").read_text())
+    ev = json.loads((out / "evaluate" / "evaluate.json").read_text(encoding="utf-8"))
     assert ev["median_abs_distance_to_truth_mm"] <= 0.15
     assert ev["camera_centre_rms_mm"] <= 0.3
-    reg = json.loads((out / "register" / "registration.json").read_text())
+    reg = json.loads((out / "register" / "registration.json").read_text(encoding="utf-8"))
     assert reg["success"] is True

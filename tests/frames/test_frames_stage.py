@@ -136,7 +136,7 @@ def test_run_on_a_folder_writes_images_masks_camera(tmp_path):
     assert img.shape == (60, 80, 3) and mask.shape == (60, 80)
     assert set(np.unique(mask)) <= {0, 255}
     assert mask[30, 40] == 255 and mask[0, 0] == 0  # centre valid, dark corner outside
-    info = json.loads(res.summary_path.read_text())
+    info = json.loads(res.summary_path.read_text(encoding="utf-8"))
     assert info["num_keyframes"] == 8 and info["num_source_frames"] == 8
     assert [f["source_index"] for f in info["frames"]] == list(range(8))
 

@@ -97,7 +97,7 @@ def run_pipeline_sfm(phantom_dir: Path, work: Path, erode_px: int = 6) -> dict[s
     res = run(cfg, frames_dir=fdir, out_dir=work / "sfm")
     import json
 
-    cams = json.loads(res.cameras_path.read_text())
+    cams = json.loads(res.cameras_path.read_text(encoding="utf-8"))
     return {f"{im['name']}.png": np.asarray(im["center"], np.float64) for im in cams["images"]}
 
 

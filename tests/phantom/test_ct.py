@@ -37,7 +37,7 @@ def _check_iso_surface(phantom_dir):
     with flat caps across the open ends; iso points nearest to a cap are checked against the caps)."""
     from pipeline.phantom.anatomy import cap_open_ends
 
-    info = json.loads((phantom_dir / "phantom.json").read_text())
+    info = json.loads((phantom_dir / "phantom.json").read_text(encoding="utf-8"))
     ctc = info["config"]["ct"]
     voxel = ctc["voxel_mm"]
     iso, hu, img = _iso_surface_mm(phantom_dir / "ct.nii.gz")

@@ -41,7 +41,7 @@ def test_layout_and_ground_truth(tiny_phantom):
     assert not (gt.valid & (mask == 0)[None]).any()
     img = cv2.imread(str(tiny_phantom / "frames" / gt.names[0]))
     assert img.shape == (h, w, 3) and (img[mask == 0] == 0).all()
-    info = json.loads((tiny_phantom / "phantom.json").read_text())
+    info = json.loads((tiny_phantom / "phantom.json").read_text(encoding="utf-8"))
     assert info["seed"] == cfg.seed and info["config"]["seed"] == cfg.seed
     assert info["config"]["endoscope"]["width"] == w and info["config"]["airway"]["target_triangles"] == 20_000
     assert info["ct"]["spacing_mm"] == [0.5, 0.5, 0.5]
@@ -101,7 +101,7 @@ def test_cli_phantom(tmp_path):
     gt = load_ground_truth(out)
     assert len(gt.names) == 3 and gt.intrinsics.model == "OPENCV_FISHEYE"
     assert (gt.intrinsics.width, gt.intrinsics.height) == (96, 80)
-    info = json.loads((out / "phantom.json").read_text())
+    info = json.loads((out / "phantom.json").read_text(encoding="utf-8"))
     assert info["seed"] == 5 and info["anatomy"]["n_triangles"] < 9000
 
 

@@ -27,7 +27,7 @@ def test_run_writes_registration(tmp_path, tube_scene):
     p = make_problem(tube_scene.tube, 21, n_points=6000)
     cloud, mesh = _write(tmp_path, tube_scene, p)
     res = run(RegisterConfig(), cloud=cloud, ct_mesh=mesh, out_dir=tmp_path / "out")
-    data = json.loads(res.registration.read_text())
+    data = json.loads(res.registration.read_text(encoding="utf-8"))
     for key in ("T_ct_from_cloud", "scale", "rms_mm", "inlier_fraction", "iterations", "converged", "reason",
                 "success", "confidence", "failure_reason", "history", "timings"):
         assert key in data
@@ -53,7 +53,7 @@ def test_run_with_init_file_and_landmarks(tmp_path, tube_scene):
     for init in ("T.txt", "T.json"):
         res = run(RegisterConfig(), cloud=cloud, ct_mesh=mesh, out_dir=tmp_path / f"out_{init}", init=tmp_path / init)
         assert res.success and max_error_mm(res.T_ct_from_cloud, p) < 0.25
-        assert json.loads(res.registration.read_text())["candidates"] == 0
+        assert json.loads(res.registration.read_text(encoding="utf-8"))["candidates"] == 0
     idx = [0, 500, 1000, 1500]
     rows = np.hstack([p.truth_cloud[idx], p.truth_ct[idx]])
     np.savetxt(tmp_path / "lm.csv", rows, delimiter=",", header="cloud xyz, ct xyz")
@@ -88,5 +88,5 @@ def test_cli_module(tmp_path, tube_scene):
     cli.add_arguments(parser)
     args = parser.parse_args([str(cloud), "--ct", str(mesh), "--out", str(tmp_path / "o")])
     assert cli.main(args, Config()) == 0
-    assert json.loads((tmp_path / "o" / "registration.json").read_text())["success"]
+    assert json.loads((tmp_path / "o" / "registration.json").read_text(encoding="utf-8"))["success"]
     assert isinstance(cli.HELP, str) and cli.HELP

@@ -72,7 +72,7 @@ def test_histogram_csv_counts(scene, report_ct):
 
 def test_metrics_json_values(scene, report_ct):
     cfg, res = report_ct
-    m = json.loads(res.metrics_json.read_text())
+    m = json.loads(res.metrics_json.read_text(encoding="utf-8"))
     d = scene.offsets_mm
     a = np.abs(d)
     assert m["rms_mm"] == pytest.approx(math.sqrt(float(np.sum(d * d)) / len(d)), abs=1e-5)
@@ -94,7 +94,7 @@ def test_metrics_json_values(scene, report_ct):
         np.add.at(w, tm.faces[:, k], tm.area_faces / 3)
     assert m["coverage_percent"] == pytest.approx(100 * w[cov_ref <= cfg.coverage_threshold_mm].sum() / w.sum())
     # camera path length in CT mm = 20 x its length in SfM units
-    c = np.array([im["center"] for im in json.loads(scene.cameras.read_text())["images"]])
+    c = np.array([im["center"] for im in json.loads(scene.cameras.read_text(encoding="utf-8"))["images"]])
     ref = float(np.linalg.norm(np.diff(apply_similarity(scene.T, c), axis=0), axis=1).sum())
     assert m["reconstruction"]["camera_path_length_mm"] == pytest.approx(ref)
 
@@ -114,7 +114,7 @@ def test_surface_distances_and_ct_signed_error(report_ct):
 
 def test_html_is_self_contained(report_ct):
     _, res = report_ct
-    page = res.report_html.read_text()
+    page = res.report_html.read_text(encoding="utf-8")
     assert not re.search(r"<script[^>]+src=", page), "external script"
     assert not re.search(r"<link[^>]+href=", page), "external stylesheet"
     assert not re.search(r"<img[^>]+src=\"(?!data:)", page), "external image"
@@ -125,7 +125,7 @@ def test_html_is_self_contained(report_ct):
 def test_reconstruction_only_report(report_noct):
     _, res = report_noct
     assert res.mode == "reconstruction_only"
-    m = json.loads(res.metrics_json.read_text())
+    m = json.loads(res.metrics_json.read_text(encoding="utf-8"))
     assert m["mode"] == "reconstruction_only" and m["histogram"]["quantity"] == "confidence"
     assert m["reconstruction"]["n_points"] == 3000 and m["reconstruction"]["n_cameras"] == 12
     assert not (res.out_dir / "errors.csv").exists()
@@ -139,7 +139,7 @@ def test_without_registration_the_cloud_is_taken_in_ct_mm(tmp_path, scene):
               ct_mesh=scene.ct)
     cloud = read_ply(res.aligned_cloud_ply)
     np.testing.assert_allclose(cloud.scalars["distance_mm"], scene.offsets_mm[:300], atol=1e-4)
-    assert json.loads(res.metrics_json.read_text())["scale"] == 1.0
+    assert json.loads(res.metrics_json.read_text(encoding="utf-8"))["scale"] == 1.0
 
 
 def test_bad_inputs(tmp_path, scene):
@@ -171,19 +171,19 @@ def test_cli_errormap(tmp_path, scene, capsys):
     assert cli.main(args, cfg) == 0
     out = capsys.readouterr().out
     assert "RMS" in out and "report.html" in out
-    assert json.loads((tmp_path / "out" / "metrics.json").read_text())["max_distance_mm"] == 4.0
+    assert json.loads((tmp_path / "out" / "metrics.json").read_text(encoding="utf-8"))["max_distance_mm"] == 4.0
 
 
 def test_failed_registration_is_flagged(tmp_path):
     small = build_scene(tmp_path / "s", n_points=200)
-    reg = json.loads(small.registration.read_text())
+    reg = json.loads(small.registration.read_text(encoding="utf-8"))
     reg.update(success=False, failure_reason="inlier fraction 0.10 < 0.3")
     (tmp_path / "reg.json").write_text(json.dumps(reg))
     res = run(ReportConfig(png_views=1, png_size_px=200), out_dir=tmp_path / "out", cloud=small.cloud,
               ct_mesh=small.ct, registration=tmp_path / "reg.json")
-    m = json.loads(res.metrics_json.read_text())
+    m = json.loads(res.metrics_json.read_text(encoding="utf-8"))
     assert m["registration_success"] is False and m["registration"]["failure_reason"].startswith("inlier")
-    assert "REGISTRATION FAILED (inlier fraction 0.10" in res.report_html.read_text()
+    assert "REGISTRATION FAILED (inlier fraction 0.10" in res.report_html.read_text(encoding="utf-8")
 
 
 @pytest.mark.parametrize("with_cameras", [True, False])
@@ -191,7 +191,7 @@ def test_reconstruction_only_plain_cloud_is_coloured_by_depth(tmp_path, scene, w
     write_ply(tmp_path / "plain.ply", read_ply(scene.cloud).vertices[:400])
     res = run(ReportConfig(png_views=1, png_size_px=200), out_dir=tmp_path / "out", cloud=tmp_path / "plain.ply",
               cameras=scene.cameras if with_cameras else None)
-    m = json.loads(res.metrics_json.read_text())
+    m = json.loads(res.metrics_json.read_text(encoding="utf-8"))
     assert m["histogram"]["quantity"] == ("depth_to_nearest_camera" if with_cameras else "distance_to_centroid")
     assert m["reconstruction"]["has_colors"] is False
     with open(res.histogram_csv) as fh:

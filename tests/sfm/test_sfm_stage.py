@@ -55,7 +55,7 @@ def test_sfm_on_phantom_recovers_the_path_with_fixed_intrinsics(phantom_frames):
     intr = load_intrinsics(root / "frames" / "camera.yaml")
     np.testing.assert_allclose(list(cam.params), [intr.fx, intr.fy, intr.cx + 0.5, intr.cy + 0.5], rtol=1e-9)
     # cameras.json: 4x4 cam_from_world and its centre agree
-    cams = json.loads(res.cameras_path.read_text())
+    cams = json.loads(res.cameras_path.read_text(encoding="utf-8"))
     assert cams["registered"] == 16 and cams["units"].startswith("sfm")
     for im in cams["images"]:
         M = np.array(im["cam_from_world"])
@@ -63,7 +63,7 @@ def test_sfm_on_phantom_recovers_the_path_with_fixed_intrinsics(phantom_frames):
         np.testing.assert_allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3), atol=1e-9)
         np.testing.assert_allclose(-M[:3, :3].T @ M[:3, 3], im["center"], atol=1e-9)
     assert res.sparse_path.stat().st_size > 0
-    assert json.loads(res.summary_path.read_text())["num_inlier_matches"] > 1000
+    assert json.loads(res.summary_path.read_text(encoding="utf-8"))["num_inlier_matches"] > 1000
 
 
 def _smooth_frames(out, n, start=0):
