@@ -33,6 +33,12 @@ class IcpOptions:
     rotation_tol_deg: float = 1e-3
     translation_tol: float = 1e-5
     """Convergence when the cloud's points move less than this fraction of its RMS radius."""
+    stall_window: int = 10
+    stall_fraction: float = 0.05
+    """Also converged ('stalled') when over the last ``stall_window`` iterations the points moved
+    (RMS, CT mm) less than this fraction of the RMS residual *and* less than half the path they
+    travelled step by step: the transform only jitters back and forth as matches switch, far
+    below what the data can resolve (a slow but steady drift is not a stall)."""
     threads: int | None = None
     stage: str = ""
 
@@ -88,6 +94,9 @@ def run_icp(
     converged, reason = False, "max_iterations"
     m = None
     it = 0
+    probe = P[:: max(1, len(P) // 256)]  # points on which the net motion of the transform is measured
+    past_T: list[np.ndarray] = [T.copy()]
+    step_len: list[float] = []
     for it in range(1, opts.iterations + 1):
         x = sv.apply(T, P)
         m = mt.compute_matches(target, x, hints, opts.threads)
@@ -140,6 +149,15 @@ def run_icp(
         if d_rot < opts.rotation_tol_deg and d_trans < opts.translation_tol * size_mm:
             converged, reason = True, "converged"
             break
+        step_len.append(float(np.sqrt(np.mean(np.sum((sv.apply(T, probe) - sv.apply(past_T[-1], probe)) ** 2, axis=1)))))
+        past_T.append(T.copy())
+        if opts.stall_window > 0 and len(past_T) > opts.stall_window:
+            T_old = past_T[-opts.stall_window - 1]
+            net = float(np.sqrt(np.mean(np.sum((sv.apply(T, probe) - sv.apply(T_old, probe)) ** 2, axis=1))))
+            path = sum(step_len[-opts.stall_window:])
+            if net < opts.stall_fraction * rms and net < 0.5 * path:
+                converged, reason = True, "stalled"
+                break
     # evaluate at the final transform
     x = sv.apply(T, P)
     m = mt.compute_matches(target, x, hints, opts.threads)
