@@ -9,6 +9,7 @@ config or input reruns exactly what depends on it.
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,7 +17,7 @@ from typing import Any, Callable
 
 from pipeline.config import Config, dump_yaml, to_dict
 from pipeline.errors import InputError, UserError
-from pipeline.io_utils import read_json
+from pipeline.io_utils import read_json, write_text
 from pipeline.log import get_logger
 from pipeline.runfolder import RunFolder, clean_stale_temporaries, fingerprint
 
@@ -214,7 +215,14 @@ def run_pipeline(
         with rf.stage(name, fp) as ctx:
             spec.call(cfg, inputs, rf, ctx.tmp_dir)
             summary_file = ctx.tmp_dir / f"{name}.json"
-            ctx.summary = read_json(summary_file) if summary_file.exists() else {}
+            if summary_file.exists():
+                # the stage ran in a temporary folder that is about to become its folder: make the
+                # paths its summary names point at where the files will be
+                text = summary_file.read_text(encoding="utf-8").replace(str(ctx.tmp_dir), str(rf.stage_dir(name)))
+                write_text(summary_file, text)
+                ctx.summary = json.loads(text)
+            else:
+                ctx.summary = {}
         seconds[name] = time.perf_counter() - t0
         summaries[name] = ctx.summary
         ran.append(name)

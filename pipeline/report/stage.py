@@ -227,7 +227,7 @@ def run(
     summary = {k: (str(v) if isinstance(v, Path) else [str(x) for x in v] if isinstance(v, list) else v)
                for k, v in asdict(res).items()}
     write_json(out_dir / "report.json", summary)
-    log.info("report written to %s (%.1f s)", res.report_html, res.seconds)
+    log.info("report written: %s (%.1f s)", Path(res.report_html).name, res.seconds)
     return res
 
 
