@@ -6,7 +6,8 @@ Measured, all in CT millimetres:
 - ``camera_centre_rms_best_similarity_mm``: the same after the best similarity fit of the SfM
   centres to the true ones (SfM alone, independent of the registration);
 - ``median_abs_distance_to_truth_mm`` / ``p90_abs_distance_to_truth_mm``: aligned dense cloud to
-  the true surface ``ct_mesh.ply`` of the phantom;
+  the true surface ``ct_mesh.ply`` of the phantom; ``completeness``: share of the true surface that
+  the cameras saw lying within 0.5 mm of the aligned cloud (as in ``pipeline.dense.evaluate``);
 - ``registration_vs_best_similarity``: rotation (deg), scale ratio and centre offset between the
   estimated ``T_ct_from_cloud`` and the similarity fitted from the camera centres.
 """
@@ -63,8 +64,8 @@ def camera_centres(run_dir: Path, gt) -> tuple[np.ndarray, np.ndarray, list[str]
 def run(*, run_dir: Path, ground_truth: Path, out_dir: Path) -> dict:
     """Measure the run in ``run_dir`` against the phantom in ``ground_truth``; writes ``evaluate.json``."""
     from pipeline._o3d import o3d
+    from pipeline.dense.evaluate import cloud_accuracy
     from pipeline.phantom import load_ground_truth
-    from pipeline.spatial import CovarianceTree
 
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     gt = load_ground_truth(ground_truth)
@@ -92,14 +93,13 @@ def run(*, run_dir: Path, ground_truth: Path, out_dir: Path) -> dict:
             "centroid_offset_mm": float(np.linalg.norm(apply(T, est.mean(0)[None])[0] - apply(T_best, est.mean(0)[None])[0])),
         }
         cloud = o3d.io.read_point_cloud(str(run_dir / "dense" / "cloud.ply"))
-        pts = apply(T, np.asarray(cloud.points))
-        mesh = o3d.io.read_triangle_mesh(str(gt.ct_mesh_path))
-        tree = CovarianceTree(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
-        d = tree.closest_points(pts).distances
-        out["median_abs_distance_to_truth_mm"] = float(np.median(d))
-        out["p90_abs_distance_to_truth_mm"] = float(np.percentile(d, 90))
-        out["mean_abs_distance_to_truth_mm"] = float(np.mean(d))
-        out["cloud_points"] = int(len(pts))
+        acc = cloud_accuracy(apply(T, np.asarray(cloud.points)), gt)
+        out["median_abs_distance_to_truth_mm"] = acc["median_distance_mm"]
+        out["p90_abs_distance_to_truth_mm"] = acc["p90_distance_mm"]
+        out["mean_abs_distance_to_truth_mm"] = acc["mean_distance_mm"]
+        out["completeness"] = acc["completeness"]
+        out["completeness_within_mm"] = acc["completeness_within_mm"]
+        out["cloud_points"] = acc["num_points"]
     log.info("ground truth: camera centres %.3f mm (SfM alone %.3f mm)", out.get("camera_centre_rms_mm", float("nan")), rms_best)
     write_json(out_dir / "evaluate.json", out)
     return out

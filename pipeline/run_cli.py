@@ -40,7 +40,7 @@ def summarise(result, log) -> None:
         if key in rp:
             lines.append(f"{key}: {rp[key]:.3f}")
     ev = s.get("evaluate") or {}
-    for key in ("camera_centre_rms_mm", "median_abs_distance_to_truth_mm"):
+    for key in ("camera_centre_rms_mm", "median_abs_distance_to_truth_mm", "completeness"):
         if key in ev:
             lines.append(f"ground truth {key}: {ev[key]:.3f}")
     for name, sec in result.seconds.items():
