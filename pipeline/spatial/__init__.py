@@ -5,7 +5,7 @@
 >>> res = tree.closest_points(points)                       # cold
 >>> res = tree.closest_points(moved, hint_faces=res.faces)  # warm re-query
 
-See ``.notes/spatial.md`` for the strategies, the API and the benchmark.
+See the README section *Closest points* for the strategies, the API and the benchmark.
 """
 
 from ._api import (
@@ -19,13 +19,6 @@ from ._api import (
 )
 from .bruteforce import closest_points_bruteforce
 
-__all__ = [
-    "ClosestPointResult",
-    "LinearSearch",
-    "BoundingSphereSearch",
-    "Octree",
-    "KDTree",
-    "CovarianceTree",
-    "STRATEGIES",
-    "closest_points_bruteforce",
-]
+from ._api import __all__ as _api_all
+
+__all__ = [*_api_all, "closest_points_bruteforce"]

@@ -117,7 +117,7 @@ class _SpatialIndex:
     """Common interface of the five strategies (see the module docstring)."""
 
     _kind: ClassVar[str] = ""
-    #: default ``leaf_size`` of the strategy (measured; see .notes/spatial.md)
+    #: default ``leaf_size`` of the strategy (measured; see the README, Closest points)
     default_leaf_size: ClassVar[int] = 8
 
     def __init__(
