@@ -22,3 +22,20 @@ def shared_path(*parts: str) -> Path:
 def shared_data() -> Path:
     """The ``../shared/data`` folder (skip when absent)."""
     return shared_path()
+
+
+def make_small_phantom(out_dir: Path, *, seed: int, frames: int, path_length_mm: float,
+                       size: tuple[int, int] | None = None, video: bool = False) -> Path:
+    """A small procedural phantom without its CT volume (fast), for stage tests; returns ``out_dir``."""
+    from pipeline.phantom import PhantomConfig
+    from pipeline.phantom import run as phantom
+
+    cfg = PhantomConfig(seed=seed)
+    cfg.write_ct = False
+    cfg.write_video = video
+    cfg.endoscope.frames = frames
+    if size is not None:
+        cfg.endoscope.width, cfg.endoscope.height = size
+    cfg.path.length_mm = path_length_mm
+    phantom(cfg, out_dir=out_dir)
+    return out_dir

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from pipeline.dense.views import SparseModel, View
+from tests.conftest import make_small_phantom
 
 
 def plane_texture(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
@@ -74,18 +75,11 @@ def small_phantom_run(tmp_path_factory):
     """A 20-frame 320x256 phantom run through frames and sfm (shared by the dense tests)."""
     from pipeline.frames import FramesConfig
     from pipeline.frames import run as frames
-    from pipeline.phantom import PhantomConfig
-    from pipeline.phantom import run as phantom
     from pipeline.sfm import SfmConfig
     from pipeline.sfm import run as sfm
 
     root = tmp_path_factory.mktemp("phantom_run")
-    cfg = PhantomConfig(seed=3)
-    cfg.write_ct = False
-    cfg.write_video = False
-    cfg.endoscope.frames = 20
-    cfg.path.length_mm = 10.0
-    phantom(cfg, out_dir=root / "ph")
+    make_small_phantom(root / "ph", seed=3, frames=20, path_length_mm=10.0)
     frames(FramesConfig(), source=root / "ph" / "frames", intrinsics=root / "ph" / "intrinsics.yaml",
            out_dir=root / "frames", mask=root / "ph" / "mask.png")
     sfm(SfmConfig(), frames_dir=root / "frames", out_dir=root / "sfm")

@@ -5,19 +5,11 @@ from __future__ import annotations
 import json
 
 from pipeline.cli import main
+from tests.conftest import make_small_phantom
 
 
 def test_reconstruct_command_writes_all_three_stages(tmp_path):
-    from pipeline.phantom import PhantomConfig
-    from pipeline.phantom import run as phantom
-
-    cfg = PhantomConfig(seed=2)
-    cfg.write_ct = False
-    cfg.endoscope.frames = 12
-    cfg.endoscope.width, cfg.endoscope.height = 160, 128
-    cfg.path.length_mm = 6.0
-    ph = tmp_path / "ph"
-    phantom(cfg, out_dir=ph)
+    ph = make_small_phantom(tmp_path / "ph", seed=2, frames=12, path_length_mm=6.0, size=(160, 128), video=True)
     out = tmp_path / "run"
     rc = main(["-q", "reconstruct", str(ph / "video.mp4"), "--intrinsics", str(ph / "intrinsics.yaml"),
                "--mask", str(ph / "mask.png"), "--out", str(out), "--fast", "--set", "dense.poisson_depth=6"])

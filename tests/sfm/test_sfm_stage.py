@@ -14,22 +14,14 @@ from pipeline.frames import FramesConfig
 from pipeline.frames import run as frames
 from pipeline.sfm import SfmConfig
 from pipeline.sfm import run as sfm
+from tests.conftest import make_small_phantom
 
 
 @pytest.fixture(scope="module")
 def phantom_frames(tmp_path_factory):
     """16 frames of a 160x128 phantom through the frames stage."""
-    from pipeline.phantom import PhantomConfig
-    from pipeline.phantom import run as phantom
-
     root = tmp_path_factory.mktemp("sfm_phantom")
-    cfg = PhantomConfig(seed=5)
-    cfg.write_ct = False
-    cfg.write_video = False
-    cfg.endoscope.frames = 16
-    cfg.endoscope.width, cfg.endoscope.height = 160, 128
-    cfg.path.length_mm = 8.0
-    phantom(cfg, out_dir=root / "ph")
+    make_small_phantom(root / "ph", seed=5, frames=16, path_length_mm=8.0, size=(160, 128))
     frames(FramesConfig(), source=root / "ph" / "frames", intrinsics=root / "ph" / "intrinsics.yaml",
            out_dir=root / "frames", mask=root / "ph" / "mask.png")
     return root
