@@ -98,6 +98,25 @@ def _subsample(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
     return np.sort(rng.choice(n, size=k, replace=False))
 
 
+def _fine_options(cfg: RegisterConfig, T_start: np.ndarray, threads: int | None) -> IcpOptions:
+    """The fine stage's robust point-to-plane ICP, its scale kept within 2x of ``T_start``'s
+    (the fine stage polishes: a scale that runs away is a collapse into a wrong basin)."""
+    s0 = float(np.cbrt(np.linalg.det(T_start[:3, :3])))
+    return IcpOptions(
+        iterations=cfg.max_iterations,
+        metric=cfg.method,
+        weighting="sigma",
+        inlier_sigma=cfg.inlier_sigma,
+        max_distance_mm=cfg.max_distance_mm,
+        with_scale=cfg.estimate_scale,
+        rotation_tol_deg=cfg.rotation_tol_deg,
+        translation_tol=cfg.translation_tol,
+        threads=threads,
+        stage="fine",
+        scale_bounds=(s0 / 2, s0 * 2),
+    )
+
+
 def register_points(
     points: np.ndarray,
     tree,
@@ -204,11 +223,32 @@ def register_points(
             refined.append((out.trimmed_rms_mm / s_o, out))
         refined.sort(key=lambda r: r[0])
         best_score, best = refined[0]
+        polished_best = None
         for score, out in refined[1:]:
             s_b = np.cbrt(np.linalg.det(best.T[:3, :3]))
-            if ini.distinct(out.T, best.T, P_ref, 0.05 * cloud_radius * s_b):
-                margin = float((score - best_score) / max(score, 1e-300))
+            tol = 0.05 * cloud_radius * s_b
+            if not ini.distinct(out.T, best.T, P_ref, tol):
+                continue
+            margin = float((score - best_score) / max(score, 1e-300))
+            if margin >= cfg.min_margin:
                 break
+            # The trimmed residual has plateaus: two starts in one basin can stall apart
+            # (sliding or rolling in a tube). Before calling the fit ambiguous, polish both
+            # with the fine stage's robust objective; if they meet, the runner-up is no
+            # alternative and the next distinct candidate (if any) gives the margin.
+            if polished_best is None:
+                polished_best = run_icp(P_ref, target, best.T, _fine_options(cfg, best.T, threads))
+            polished = run_icp(P_ref, target, out.T, _fine_options(cfg, out.T, threads))
+            if not ini.distinct(polished.T, polished_best.T, P_ref, tol):
+                margin = 1.0
+                continue
+            s_p = np.cbrt(np.linalg.det(polished.T[:3, :3]))
+            score_b = polished_best.trimmed_rms_mm / np.cbrt(np.linalg.det(polished_best.T[:3, :3]))
+            score_p = polished.trimmed_rms_mm / s_p
+            margin = float(abs(score_p - score_b) / max(score_p, score_b, 1e-300))
+            if score_p < score_b:  # the polished runner-up fits better: it is the start
+                best, polished_best = polished, polished
+            break
         history += best.history
         T_start = best.T
         timings["refine"] = time.perf_counter() - t0
@@ -225,20 +265,7 @@ def register_points(
     # fine stage: robust threshold, warm-started closest points, then full resolution
     t0 = time.perf_counter()
     c0 = time.process_time()
-    fine_opts = IcpOptions(
-        iterations=cfg.max_iterations,
-        metric=cfg.method,
-        weighting="sigma",
-        inlier_sigma=cfg.inlier_sigma,
-        max_distance_mm=cfg.max_distance_mm,
-        with_scale=cfg.estimate_scale,
-        rotation_tol_deg=cfg.rotation_tol_deg,
-        translation_tol=cfg.translation_tol,
-        threads=threads,
-        stage="fine",
-        # the fine stage polishes: the scale may not run away (a collapse is a wrong basin)
-        scale_bounds=(float(np.cbrt(np.linalg.det(T_start[:3, :3]))) / 2, float(np.cbrt(np.linalg.det(T_start[:3, :3]))) * 2),
-    )
+    fine_opts = _fine_options(cfg, T_start, threads)
     idx_f = _subsample(len(P), cfg.fine_points, rng)
     fine = run_icp(P[idx_f], target, T_start, fine_opts, hints=hints_all[idx_f])
     hints_all[idx_f] = fine.matches.faces
