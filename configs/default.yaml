@@ -226,6 +226,11 @@ sfm:
   random_seed: 0
   # Threads for extraction, matching and mapping (-1 = all cores).
   num_threads: 2
+  # Extract features and map on one thread (matching stays threaded), so that the same
+  # frames give bit-identical poses and a rerun or a resumed run reproduces a run. Threaded
+  # extraction numbers the images in the order the threads finish, and threaded bundle
+  # adjustment sums in a varying order. False: everything with ``num_threads``.
+  deterministic: true
 # Stage 3: dense multi-view stereo and surface.
 dense:
   # 'auto' (COLMAP PatchMatch where pycolmap has CUDA, else torch plane sweep), 'colmap' or 'torch'.

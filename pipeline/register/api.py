@@ -239,7 +239,9 @@ def register_points(
             if polished_best is None:
                 polished_best = run_icp(P_ref, target, best.T, _fine_options(cfg, best.T, threads))
             polished = run_icp(P_ref, target, out.T, _fine_options(cfg, out.T, threads))
-            if not ini.distinct(polished.T, polished_best.T, P_ref, tol):
+            # polished fits in one basin can still stall apart along a flat valley: only one
+            # that lands a quarter of the cloud's radius away is an alternative
+            if not ini.distinct(polished.T, polished_best.T, P_ref, 5.0 * tol):
                 margin = 1.0
                 continue
             s_p = np.cbrt(np.linalg.det(polished.T[:3, :3]))

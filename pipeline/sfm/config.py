@@ -51,3 +51,9 @@ class SfmConfig:
 
     num_threads: int = 2
     """Threads for extraction, matching and mapping (-1 = all cores)."""
+
+    deterministic: bool = True
+    """Extract features and map on one thread (matching stays threaded), so that the same
+    frames give bit-identical poses and a rerun or a resumed run reproduces a run. Threaded
+    extraction numbers the images in the order the threads finish, and threaded bundle
+    adjustment sums in a varying order. False: everything with ``num_threads``."""

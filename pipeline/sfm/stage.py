@@ -75,7 +75,8 @@ def mapping_options(cfg: SfmConfig, pycolmap):
     opts.min_num_matches = cfg.min_num_matches
     opts.multiple_models = True
     opts.min_model_size = 3
-    opts.num_threads = cfg.num_threads
+    map_threads = 1 if cfg.deterministic else cfg.num_threads
+    opts.num_threads = map_threads
     opts.random_seed = cfg.random_seed
     opts.extract_colors = True
     refine = cfg.refine_intrinsics
@@ -92,7 +93,7 @@ def mapping_options(cfg: SfmConfig, pycolmap):
     m.filter_min_tri_angle = cfg.min_tri_angle_deg
     m.ba_local_min_tri_angle = max(cfg.min_tri_angle_deg, 2.0)
     m.max_reg_trials = 5
-    m.num_threads = cfg.num_threads
+    m.num_threads = map_threads
     m.random_seed = cfg.random_seed
     opts.mapper = m
     t = opts.triangulation
@@ -146,7 +147,7 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
     if mask_dir is not None:
         reader.mask_path = str(mask_dir)
     ext = pycolmap.FeatureExtractionOptions()
-    ext.num_threads = cfg.num_threads
+    ext.num_threads = 1 if cfg.deterministic else cfg.num_threads
     ext.use_gpu = False
     ext.sift.max_num_features = cfg.max_num_features
     ext.sift.peak_threshold = cfg.sift_peak_threshold
@@ -168,7 +169,10 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
     pairing.quadratic_overlap = cfg.quadratic_overlap
     pairing.num_threads = cfg.num_threads
     log.info("sfm: sequential matching (overlap %d, quadratic %s)", cfg.sequential_overlap, cfg.quadratic_overlap)
-    pycolmap.match_sequential(db_path, matching_options=match, pairing_options=pairing, device=pycolmap.Device.cpu)
+    verify = pycolmap.TwoViewGeometryOptions()
+    verify.ransac.random_seed = cfg.random_seed  # COLMAP's default (-1) seeds from the clock
+    pycolmap.match_sequential(db_path, matching_options=match, pairing_options=pairing,
+                              verification_options=verify, device=pycolmap.Device.cpu)
 
     # feature and inlier-match statistics per image (inlier matches, not just verified pairs)
     db = pycolmap.Database.open(db_path)

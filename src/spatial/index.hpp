@@ -19,6 +19,7 @@
 #include "geometry.hpp"
 #include "parallel.hpp"
 #include "things.hpp"
+#include "wide.hpp"
 
 namespace spatial {
 
@@ -656,7 +657,9 @@ template <class Things>
 class CovarianceTree : public IndexImpl<CovarianceTree<Things>, Things> {
  public:
   Things things_;
-  std::vector<ObbNode> nodes_;
+  std::vector<ObbNode> nodes_;  // the binary tree (build only)
+  WideTree wide_;
+  int64_t n_nodes_ = 0;
   int depth_ = 0;
 
   CovarianceTree(const BuildInput& in, const BuildOptions& opt) : in_(in), opt_(opt), K_(in.K) {
@@ -683,18 +686,15 @@ class CovarianceTree : public IndexImpl<CovarianceTree<Things>, Things> {
     std::vector<double>().swap(keys_);
     things_.build(in, perm_, opt.threads);
     std::vector<int64_t>().swap(perm_);
-    link_binary(nodes_, in.n, parent_, leaf_of_);
+    // searches run on the 4-wide float layout of the tree (wide.hpp); the binary nodes go
+    wide_.build(nodes_, in.n, g_);
+    n_nodes_ = static_cast<int64_t>(nodes_.size());
+    std::vector<ObbNode>().swap(nodes_);
   }
-  std::vector<int32_t> parent_, leaf_of_;
-  void search(const double* p, Hit& hit) const { search_binary(nodes_, things_, p, hit); }
-  void search_from(const double* p, Hit& hit) const {
-    search_binary_from(nodes_, parent_, leaf_of_, things_, p, hit);
-  }
-  size_t nbytes() const override {
-    return things_.nbytes() + nodes_.capacity() * sizeof(ObbNode) +
-           (parent_.capacity() + leaf_of_.capacity()) * sizeof(int32_t);
-  }
-  Stats stats() const override { return Stats{static_cast<int64_t>(nodes_.size()), depth_}; }
+  void search(const double* p, Hit& hit) const { wide_.search(things_, p, hit); }
+  void search_from(const double* p, Hit& hit) const { wide_.search_from(things_, p, hit); }
+  size_t nbytes() const override { return things_.nbytes() + wide_.nbytes(); }
+  Stats stats() const override { return Stats{n_nodes_, depth_}; }
 
  private:
   const BuildInput& in_;

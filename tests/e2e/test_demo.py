@@ -119,13 +119,20 @@ def test_resume_after_ctrl_c_and_kill_9(demo_run, tmp_path):
     assert st["frames"]["finished"] == frames_finished and st["sfm"]["finished"] == sfm_finished
     assert all(rec["status"] == "done" for rec in st.values())
     assert not list(out.glob(".*.tmp")), "temporary folders left behind"
-    # 4. the same results as the uninterrupted run
+    # 4. the same results as the uninterrupted run: bit-identical poses (the sfm stage is
+    # deterministic), and the same accuracy downstream
+    np.testing.assert_array_equal(_centres_sfm(out), _centres_sfm(demo_run))
     a = json.loads((demo_run / "evaluate" / "evaluate.json").read_text(encoding="utf-8"))
     b = json.loads((out / "evaluate" / "evaluate.json").read_text(encoding="utf-8"))
     assert b["frames_compared"] == a["frames_compared"]
     for key in ("camera_centre_rms_mm", "median_abs_distance_to_truth_mm", "camera_centre_rms_best_similarity_mm"):
         assert b[key] == pytest.approx(a[key], rel=0.05, abs=0.01), key
     np.testing.assert_allclose(_centres_ct(out), _centres_ct(demo_run), atol=0.1)
+
+
+def _centres_sfm(run: Path) -> np.ndarray:
+    cams = json.loads((run / "sfm" / "cameras.json").read_text(encoding="utf-8"))["images"]
+    return np.array([c["center"] for c in sorted(cams, key=lambda c: c["name"])])
 
 
 def _centres_ct(run: Path) -> np.ndarray:
