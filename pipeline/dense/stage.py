@@ -280,7 +280,11 @@ def poisson_surface(pcd, depth: int, trim_quantile: float):
     extent = float(np.max(pcd.get_axis_aligned_bounding_box().get_extent()))
     cell = extent / (2**depth)
     thin = pcd.voxel_down_sample(cell / 3) if cell > 0 else pcd
-    mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(thin, depth=depth, scale=1.1, linear_fit=False)
+    # one thread: the threaded PoissonRecon in Open3D 0.20 segfaults now and then on a busy
+    # machine (isl-org/Open3D#6828, #7229; seen here in CI) and is not deterministic; it is
+    # also faster on these clouds (1.1 s vs 1.6 s for 160k points at depth 8)
+    mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+        thin, depth=depth, scale=1.1, linear_fit=False, n_threads=1)
     dens = np.asarray(dens)
     if trim_quantile > 0 and len(dens):
         mesh.remove_vertices_by_mask(dens < np.quantile(dens, trim_quantile))

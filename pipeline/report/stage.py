@@ -538,8 +538,10 @@ def _run_reconstruction_only(cfg, out_dir, cloud_data: PlyData, surf_data, centr
         cloud_fig["colors"] = cloud_data.colors[subh]
     else:
         cloud_fig.update(values=q[subh], cmin=lo, cmax=hi, colorscale="Viridis", label=qname)
+    lo3, hi3, n_out = H.robust_frame(pts, path_pts if len(centres) else None)
     fig3d = H.figure_3d(cloud=cloud_fig, surface=surf_fig,
-                        path=dict(centres=path_pts, names=names) if len(centres) else None, title_units=units)
+                        path=dict(centres=path_pts, names=names) if len(centres) else None, title_units=units,
+                        frame=(lo3, hi3))
     fighist = H.figure_histogram(hist, xlabel=qname, title=f"Reconstruction: {qname}")
     rec = metrics["reconstruction"]
     page = H.build_html(
@@ -550,7 +552,9 @@ def _run_reconstruction_only(cfg, out_dir, cloud_data: PlyData, surf_data, centr
         history=None, pngs=pngs,
         notes=[f"{k}: {v}" for k, v in metrics["measured"].items()] + [
             "No CT mesh was given (run with --ct to measure errors); the cloud is shown in its own colours "
-            "(or coloured by the histogram quantity when it has none)."],
+            "(or coloured by the histogram quantity when it has none).",
+            f"The 3-D view frames the central 99 % of the cloud along each axis (and the camera path); "
+            f"{n_out} stray points outside it are not drawn there (they are in the PLY files)."],
         extra={"reconstruction": rec, **(extra or {})},
     )
     report_html = write_text(out_dir / "report.html", page)

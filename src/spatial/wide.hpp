@@ -24,6 +24,7 @@
 #include <cstring>
 #include <vector>
 
+#include "simd.hpp"
 #include "things.hpp"
 
 namespace spatial {
@@ -63,34 +64,20 @@ inline Query4 make_query4(const double* p, const double* g) {
 }
 
 // Lower bounds of the squared distances from the query to the four boxes.
-#if defined(__GNUC__) || defined(__clang__)
-typedef float wide_v4f __attribute__((vector_size(16)));
-typedef int32_t wide_v4i __attribute__((vector_size(16)));
-
-inline wide_v4f wide_load(const float* p) {
-  wide_v4f v;
-  std::memcpy(&v, p, sizeof v);
-  return v;
-}
-
+#if SPATIAL_HAVE_V4
 inline void dist2x4(const Obb4& n, const Query4& Q, float out[4]) {
   SPATIAL_COUNT(g_box_tests);
-  const wide_v4i abs_mask = {0x7fffffff, 0x7fffffff, 0x7fffffff, 0x7fffffff};
-  const wide_v4f zero = {0.0f, 0.0f, 0.0f, 0.0f};
-  const wide_v4f d0 = Q.q[0] - wide_load(n.c[0]);
-  const wide_v4f d1 = Q.q[1] - wide_load(n.c[1]);
-  const wide_v4f d2 = Q.q[2] - wide_load(n.c[2]);
-  wide_v4f s = zero;
+  const v4f d0 = Q.q[0] - load4(n.c[0]);
+  const v4f d1 = Q.q[1] - load4(n.c[1]);
+  const v4f d2 = Q.q[2] - load4(n.c[2]);
+  v4f s = {0.0f, 0.0f, 0.0f, 0.0f};
   for (int a = 0; a < 3; ++a) {
-    const wide_v4f l = wide_load(n.R[3 * a]) * d0 + wide_load(n.R[3 * a + 1]) * d1 +
-                       wide_load(n.R[3 * a + 2]) * d2;
-    const wide_v4f x = (wide_v4f)((wide_v4i)l & abs_mask) - wide_load(n.H[a]) - Q.mq;
-    // x > 0 ? x : 0 (a NaN, an infinite margin minus an infinite coordinate, gives 0: the box
-    // is visited)
-    const wide_v4f e = (wide_v4f)((wide_v4i)x & (x > zero));
+    const v4f l = load4(n.R[3 * a]) * d0 + load4(n.R[3 * a + 1]) * d1 + load4(n.R[3 * a + 2]) * d2;
+    // (a NaN, an infinite margin minus an infinite coordinate, gives 0: the box is visited)
+    const v4f e = pos4(abs4(l) - load4(n.H[a]) - Q.mq);
     s += e * e;
   }
-  std::memcpy(out, &s, sizeof s);
+  store4(out, s);
 }
 #else
 inline void dist2x4(const Obb4& n, const Query4& Q, float out[4]) {

@@ -181,3 +181,18 @@ def test_coplanar_sheet_queries_just_above_it(strategy, offset):
     res = tree.closest_points(q)
     assert_valid_closest(res, v, f, q, ref.distances)
     assert_same_answer(res, tree.closest_points(q, hint_faces=np.roll(res.faces, 7)), v, f, q)
+
+
+def test_queries_beyond_float_range(strategy):
+    """Queries so far away (1e15..1e150) that float32 box bounds would overflow or lose every
+    digit: the CovarianceTree's float layout then visits every box; all strategies stay exact."""
+    rng = np.random.default_rng(5)
+    v, f = small_tube(2000)
+    q = np.concatenate([
+        rng.normal(size=(200, 3)) * 1e16,
+        [[1e150, 0.0, 0.0], [0.0, -3e100, 1.0], [1e15, 1e15, 1e15]],
+        v.mean(0) + rng.normal(size=(600, 3)),  # near ones in the same (Morton-ordered) batch
+    ])
+    ref = closest_points_bruteforce(v, f, q)
+    res = strategy(v, f, leaf_size=4).closest_points(q)
+    np.testing.assert_allclose(res.distances, ref.distances, rtol=1e-9, atol=0)
