@@ -55,6 +55,12 @@ class ReportResult:
     aligned_cloud_ply: Path | None = None
     aligned_surface_ply: Path | None = None
     ct_vtk: Path | None = None
+    """CT mesh with coverage and signed-error scalars, legacy VTK (3D Slicer, ParaView)."""
+    ct_vtp: Path | None = None
+    """The same as VTK XML PolyData."""
+    cloud_vtp: Path | None = None
+    """Aligned cloud (CT mm) with its signed distance ``distance_mm`` (and the cloud's own
+    scalars) as VTK XML PolyData."""
     errors_csv: Path | None = None
     colored_plys: list[Path] = field(default_factory=list)
     pngs: list[Path] = field(default_factory=list)
@@ -312,13 +318,17 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
         colored.append(write_ply(out_dir / "aligned_surface_distance_colored.ply", surf_pts, faces=surf_data.faces,
                                  colors=_rgb8(R.colormap_rgb(surf_signed, SIGNED_CMAP[0], -crange, crange)),
                                  comments=comments))
-    from pipeline.report.vtk import write_vtk_polydata
+    from pipeline.report.vtk import write_vtk_polydata, write_vtp_polydata
 
+    ct_scalars = {"coverage_distance_mm": coverage,
+                  "covered": (coverage <= cfg.coverage_threshold_mm).astype(np.float64),
+                  "signed_error_mm": ct_signed}
+    ct_vtp = write_vtp_polydata(out_dir / "ct_errormap.vtp", V, F, normals=N, point_scalars=ct_scalars)
+    cloud_vtp = write_vtp_polydata(out_dir / "aligned_cloud.vtp", pts, normals=cloud_normals,
+                                   point_scalars={"distance_mm": signed,
+                                                  **{k: v for k, v in cloud_data.scalars.items() if k != "distance_mm"}})
     ct_vtk = write_vtk_polydata(
-        out_dir / "ct_errormap.vtk", V, F, normals=N,
-        point_scalars={"coverage_distance_mm": coverage,
-                       "covered": (coverage <= cfg.coverage_threshold_mm).astype(np.float64),
-                       "signed_error_mm": ct_signed},
+        out_dir / "ct_errormap.vtk", V, F, normals=N, point_scalars=ct_scalars,
         title=f"endorecon CT error map, mm; coverage capped at {maxd} mm; signed_error_mm NaN where no point",
     )
     cov_rgb = R.colormap_rgb(coverage, COVERAGE_CMAP[0], 0.0, maxd)
@@ -446,7 +456,8 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
     metrics_json = write_json(out_dir / "metrics.json", metrics)
     return ReportResult(
         out_dir=out_dir, report_html=report_html, metrics_json=metrics_json, histogram_csv=hist_csv, mode="ct",
-        aligned_cloud_ply=aligned_cloud, aligned_surface_ply=aligned_surface, ct_vtk=ct_vtk, errors_csv=errors_csv,
+        aligned_cloud_ply=aligned_cloud, aligned_surface_ply=aligned_surface, ct_vtk=ct_vtk, ct_vtp=ct_vtp,
+        cloud_vtp=cloud_vtp, errors_csv=errors_csv,
         colored_plys=colored, pngs=[p for p, _ in pngs], rms_mm=dm["rms_mm"], median_mm=dm["median_mm"],
         p95_mm=dm["p95_mm"], inlier_fraction=dm["inlier_fraction"], coverage_percent=cm["coverage_percent"],
     )

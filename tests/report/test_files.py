@@ -143,3 +143,33 @@ def test_vtk_opens_in_vtk_itself(tmp_path, tube):
     assert poly.GetNumberOfPoints() == len(tube.vertices) and poly.GetNumberOfPolys() == len(tube.faces)
     np.testing.assert_allclose(vtk_to_numpy(poly.GetPointData().GetArray("coverage_distance_mm")), cov, rtol=1e-6)
     assert poly.GetPointData().GetNormals() is not None
+
+
+def test_vtp_opens_in_vtk_itself(tmp_path, tube):
+    """The XML PolyData files (mesh and point cloud) read back by VTK's own XML reader."""
+    vtk = pytest.importorskip("vtk")
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    from pipeline.report.vtk import write_vtp_polydata
+
+    err = np.linspace(-1, 1, len(tube.vertices))
+    err[::7] = np.nan
+    far = tube.vertices + 1e6  # float64 positions keep sub-micrometre detail far from the origin
+    for faces in (tube.faces, None):
+        path = write_vtp_polydata(tmp_path / "m.vtp", far, faces, normals=tube.normals,
+                                  point_scalars={"signed_error_mm": err, "covered": (err > 0).astype(float)})
+        r = vtk.vtkXMLPolyDataReader()
+        r.SetFileName(str(path))
+        r.Update()
+        poly = r.GetOutput()
+        assert poly.GetNumberOfPoints() == len(far)
+        if faces is None:
+            assert poly.GetNumberOfVerts() == len(far) and poly.GetNumberOfPolys() == 0
+        else:
+            assert poly.GetNumberOfPolys() == len(faces)
+            conn = vtk_to_numpy(poly.GetPolys().GetConnectivityArray()).reshape(-1, 3)
+            np.testing.assert_array_equal(conn, faces)
+        np.testing.assert_array_equal(vtk_to_numpy(poly.GetPoints().GetData()), far)
+        back = vtk_to_numpy(poly.GetPointData().GetArray("signed_error_mm"))
+        np.testing.assert_allclose(back, err.astype(np.float32), rtol=0, equal_nan=True)
+        np.testing.assert_allclose(vtk_to_numpy(poly.GetPointData().GetNormals()), tube.normals, atol=1e-6)

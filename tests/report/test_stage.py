@@ -19,7 +19,7 @@ from pipeline.report.stage import apply_similarity
 from tests.report.conftest import build_scene
 from tests.report.test_files import read_legacy_vtk
 
-CT_FILES = ["aligned_cloud.ply", "aligned_surface.ply", "ct_errormap.vtk", "errors.csv", "histogram.csv",
+CT_FILES = ["aligned_cloud.ply", "aligned_surface.ply", "ct_errormap.vtk", "ct_errormap.vtp", "aligned_cloud.vtp", "errors.csv", "histogram.csv",
             "metrics.json", "report.html", "report.json", "histogram.png", "registration_history.png",
             "coverage_view0.png", "coverage_view1.png", "cloud_error_view0.png", "cloud_error_view1.png",
             "aligned_cloud_distance_colored.ply", "ct_coverage_colored.ply", "ct_error_colored.ply"]
