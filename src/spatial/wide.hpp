@@ -102,7 +102,9 @@ struct WideEntry {
   double d2;
 };
 
-constexpr int WIDE_STACK = 256;
+// at most 3 entries wait per wide level, and a wide level descends at least one binary level
+// (binary depth <= MAX_SPLIT_DEPTH + log2(n) < 80)
+constexpr int WIDE_STACK = 512;
 
 // Searches the lanes of wide node `node` (all but `skip`) and their subtrees, nearest first.
 template <class Things>
