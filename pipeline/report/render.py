@@ -62,6 +62,7 @@ def render_scene(
     colorbar: tuple[str, float, float, str] | None = None,
     title: str = "",
     size_px: int = 900,
+    frame_quantile: float = 0.0,
 ) -> Path:
     """Render one view to a PNG, atomically.
 
@@ -71,6 +72,8 @@ def render_scene(
         points: (points (P,3), RGB (P,3) in [0, 1]).
         path_points: camera centres (K,3) drawn as a line on top.
         colorbar: (matplotlib colormap name, vmin, vmax, label).
+        frame_quantile: > 0: frame the points on their [q, 1 - q] screen range (widened by 5 %)
+            instead of all of them, so that a few stray points do not shrink the view.
     """
     plt = _plt()
     from matplotlib.collections import PolyCollection
@@ -92,7 +95,12 @@ def render_scene(
     if points is not None and len(points[0]):
         pts, prgb = points
         xy, z = _project(pts, d, r)
-        all_xy.append(xy)
+        if frame_quantile > 0 and len(xy) > 10:
+            qlo, qhi = np.quantile(xy, frame_quantile, axis=0), np.quantile(xy, 1.0 - frame_quantile, axis=0)
+            w = 0.05 * (qhi - qlo)
+            all_xy.append(np.array([qlo - w, qhi + w]))
+        else:
+            all_xy.append(xy)
     if not all_xy:
         raise ValueError("nothing to render")
     xy_all = np.concatenate(all_xy)

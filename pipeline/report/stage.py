@@ -530,7 +530,7 @@ def _run_reconstruction_only(cfg, out_dir, cloud_data: PlyData, surf_data, centr
     for i, view in enumerate(views):
         pngs.append((R.render_scene(out_dir / f"cloud_view{i}.png", view=view, points=(pts[sub], rgb[sub]),
                                     path_points=path_pts, colorbar=colour_label, title=f"cloud, view {i}",
-                                    size_px=cfg.png_size_px), f"cloud, view {i}"))
+                                    size_px=cfg.png_size_px, frame_quantile=0.005), f"cloud, view {i}"))
         if surf_data is not None:
             sv, sf, sc = decimate(surf_pts, surf_data.faces, cfg.png_max_faces,
                                   {"c": surf_data.colors} if surf_data.colors is not None else None)

@@ -2,8 +2,9 @@
 //
 // The binary tree is collapsed so that every wide node holds up to four children (the nodes two
 // levels down, or fewer where leaves come early), their oriented boxes stored in float32,
-// structure-of-arrays, so that one pass tests all four (the compiler turns the lane loop into
-// SSE/AVX code). Half the levels, one vectorised test per level, a quarter of the bytes per box.
+// structure-of-arrays, so that one pass tests all four (GCC/Clang vector extensions, simd.hpp:
+// one SSE sequence on any x86-64; a scalar loop elsewhere). Half the levels, one vectorised test
+// per level, less than half the bytes per box.
 //
 // Exactness. Every box distance is a lower bound of the exact distance from the query to the
 // double-precision box, so the pruning never drops a box that could hold a closer thing (the
@@ -14,7 +15,9 @@
 // is enlarged by MU * S with MU = 4e-6 (about 67 eps_f). The enlargement is split into a
 // per-box part (MU sum|c_j|, folded into the stored half extents, rounded up) and a per-query
 // part (MU sum|q_j|). The slack left (~57 eps_f * S) also covers the rounding of the final
-// subtraction, squares and sum (relative 5 eps_f of a distance that is itself at most S).
+// subtraction, squares and sum (relative 5 eps_f of a distance that is itself at most S; when
+// the half extent exceeds |l| the difference is negative and IEEE subtraction keeps its sign,
+// so the box is visited).
 // Queries so far away that float could overflow (sum|q_j| > 1e15) get an infinite margin:
 // every box is visited (a linear search, still exact).
 #pragma once

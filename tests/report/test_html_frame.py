@@ -26,3 +26,20 @@ def test_figure_uses_the_frame():
     sc = fig.layout.scene
     assert tuple(sc.zaxis.range) == (-3.0, 3.0) and sc.aspectmode == "manual"
     assert sc.aspectratio.z == 1.0 and abs(sc.aspectratio.x - 1 / 3) < 1e-12
+
+
+def test_png_rendering_frames_the_bulk(tmp_path):
+    import matplotlib.image as mpimg
+
+    from pipeline.report.render import render_scene, view_directions
+
+    rng = np.random.default_rng(2)
+    pts = np.concatenate([rng.uniform(-1, 1, (3000, 3)), [[40.0, 0, 0], [0, -40.0, 30.0]]])
+    rgb = np.full((len(pts), 3), 0.3)
+    view = view_directions(pts[:3000], 1)[0]
+    inked = []
+    for q in (0.0, 0.005):
+        png = render_scene(tmp_path / f"v{q}.png", view=view, points=(pts, rgb), size_px=300, frame_quantile=q)
+        img = mpimg.imread(png)[..., :3]
+        inked.append(float((img.min(axis=-1) < 0.6).mean()))
+    assert inked[1] > 5 * inked[0], inked
