@@ -89,26 +89,6 @@ def _div(fig, div_id: str, width: int, height: int) -> str:
     )
 
 
-def robust_frame(points: np.ndarray, extra: np.ndarray | None = None, *, quantile: float = 0.005,
-                 pad: float = 0.05) -> tuple[np.ndarray, np.ndarray, int]:
-    """Axis ranges that frame the bulk of ``points``: per axis the [quantile, 1 - quantile]
-    range, widened by ``pad`` of its size and to hold all of ``extra`` (e.g. the camera path).
-
-    A few stray points (a dense cloud keeps some) would otherwise shrink the anatomy to a corner
-    of the view. Returns (lo (3,), hi (3,), number of points outside).
-    """
-    P = np.asarray(points, np.float64)
-    P = P[np.all(np.isfinite(P), axis=1)]
-    lo, hi = np.quantile(P, quantile, axis=0), np.quantile(P, 1.0 - quantile, axis=0)
-    size = np.maximum(hi - lo, 1e-9 * max(1.0, float(np.abs(P).max())))
-    lo, hi = lo - pad * size, hi + pad * size
-    if extra is not None and len(extra):
-        E = np.asarray(extra, np.float64)
-        lo, hi = np.minimum(lo, E.min(axis=0)), np.maximum(hi, E.max(axis=0))
-    outside = int(np.sum(np.any((P < lo) | (P > hi), axis=1)))
-    return lo, hi, outside
-
-
 def figure_3d(*, mesh=None, cloud=None, surface=None, path=None, title_units: str = "mm", frame=None):
     """Plotly 3-D figure.
 
@@ -119,7 +99,7 @@ def figure_3d(*, mesh=None, cloud=None, surface=None, path=None, title_units: st
         cloud: dict(points, values|None, colors|None, cmin, cmax, colorscale, label).
         surface: dict(vertices, faces, values|None, colors|None, ...) shown as a toggleable trace.
         path: dict(centres (K,3), names list[str]).
-        frame: (lo (3,), hi (3,)) axis ranges (see :func:`robust_frame`); None: all the data.
+        frame: (lo (3,), hi (3,)) axis ranges (see :func:`pipeline.report.stats.robust_frame`); None: all the data.
     """
     import plotly.graph_objects as go
 

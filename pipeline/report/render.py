@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.io_utils import atomic_path
+from pipeline.report.stats import robust_frame
 
 
 def _plt():
@@ -96,9 +97,7 @@ def render_scene(
         pts, prgb = points
         xy, z = _project(pts, d, r)
         if frame_quantile > 0 and len(xy) > 10:
-            qlo, qhi = np.quantile(xy, frame_quantile, axis=0), np.quantile(xy, 1.0 - frame_quantile, axis=0)
-            w = 0.05 * (qhi - qlo)
-            all_xy.append(np.array([qlo - w, qhi + w]))
+            all_xy.append(np.array(robust_frame(xy, quantile=frame_quantile)[:2]))
         else:
             all_xy.append(xy)
     if not all_xy:

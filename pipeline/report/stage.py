@@ -32,6 +32,7 @@ from pipeline.report.stats import (
     distance_metrics,
     histogram,
     path_length,
+    robust_frame,
 )
 
 log = get_logger(__name__)
@@ -325,8 +326,7 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
                   "signed_error_mm": ct_signed}
     ct_vtp = write_vtp_polydata(out_dir / "ct_errormap.vtp", V, F, normals=N, point_scalars=ct_scalars)
     cloud_vtp = write_vtp_polydata(out_dir / "aligned_cloud.vtp", pts, normals=cloud_normals,
-                                   point_scalars={"distance_mm": signed,
-                                                  **{k: v for k, v in cloud_data.scalars.items() if k != "distance_mm"}})
+                                   point_scalars={"distance_mm": signed, **scalars})  # distance_mm first: active
     ct_vtk = write_vtk_polydata(
         out_dir / "ct_errormap.vtk", V, F, normals=N, point_scalars=ct_scalars,
         title=f"endorecon CT error map, mm; coverage capped at {maxd} mm; signed_error_mm NaN where no point",
@@ -549,7 +549,7 @@ def _run_reconstruction_only(cfg, out_dir, cloud_data: PlyData, surf_data, centr
         cloud_fig["colors"] = cloud_data.colors[subh]
     else:
         cloud_fig.update(values=q[subh], cmin=lo, cmax=hi, colorscale="Viridis", label=qname)
-    lo3, hi3, n_out = H.robust_frame(pts, path_pts if len(centres) else None)
+    lo3, hi3, n_out = robust_frame(pts, path_pts if len(centres) else None)
     fig3d = H.figure_3d(cloud=cloud_fig, surface=surf_fig,
                         path=dict(centres=path_pts, names=names) if len(centres) else None, title_units=units,
                         frame=(lo3, hi3))

@@ -137,3 +137,24 @@ def history_series(
         if name is not None and (not stages or stages[-1][1] != str(name)):
             stages.append((i, str(name)))
     return np.arange(len(history)), series, stages
+
+
+def robust_frame(points: np.ndarray, extra: np.ndarray | None = None, *, quantile: float = 0.005,
+                 pad: float = 0.05) -> tuple[np.ndarray, np.ndarray, int]:
+    """Axis ranges that frame the bulk of ``points`` (any dimension: 3-D, or projected 2-D): per
+    axis the [quantile, 1 - quantile] range, widened by ``pad`` of its size and to hold all of
+    ``extra`` (e.g. the camera path).
+
+    A few stray points (a dense cloud keeps some) would otherwise shrink the anatomy to a corner
+    of the view. Returns (lo (3,), hi (3,), number of points outside).
+    """
+    P = np.asarray(points, np.float64)
+    P = P[np.all(np.isfinite(P), axis=1)]
+    lo, hi = np.quantile(P, quantile, axis=0), np.quantile(P, 1.0 - quantile, axis=0)
+    size = np.maximum(hi - lo, 1e-9 * max(1.0, float(np.abs(P).max())))
+    lo, hi = lo - pad * size, hi + pad * size
+    if extra is not None and len(extra):
+        E = np.asarray(extra, np.float64)
+        lo, hi = np.minimum(lo, E.min(axis=0)), np.maximum(hi, E.max(axis=0))
+    outside = int(np.sum(np.any((P < lo) | (P > hi), axis=1)))
+    return lo, hi, outside

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.report.html import figure_3d, robust_frame
+from pipeline.report.html import figure_3d
+from pipeline.report.stats import robust_frame
 
 
 def test_robust_frame_ignores_stray_points_and_keeps_the_path():
