@@ -157,3 +157,21 @@ def require_file(path: str | os.PathLike, what: str = "input") -> Path:
     if not path.exists():
         raise InputError(f"{what} {path} not found; check the path")
     return path
+
+
+def check_output_dir(path: str | os.PathLike | None, option: str = "--out") -> None:
+    """Refuse an output folder that names an existing file, or lies under one, before any work.
+
+    Called by the CLI for every command's ``--out`` so that the mistake is one line (exit 2)
+    up front, not a ``FileExistsError`` from deep inside a stage after minutes of work.
+    """
+    if path is None:
+        return
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{option} {path} is a file, not a folder; name a new or existing folder")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise InputError(f"{option} {path}: {parent} is a file, not a folder; choose another {option}")
+            break

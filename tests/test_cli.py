@@ -76,3 +76,39 @@ def test_all_commands_registered(capsys):
     out = capsys.readouterr().out
     for name in ("run", "demo", "phantom", "reconstruct", "ct-mesh", "register", "errormap", "config"):
         assert name in out, f"sub-command {name} missing from --help"
+
+
+#: every command that writes an output folder, with its other required arguments (the inputs need
+#: not exist: the --out check comes first)
+OUT_COMMANDS = {
+    "run": ["in.mp4", "--intrinsics", "calib.yaml"],
+    "demo": [],
+    "phantom": [],
+    "reconstruct": ["in.mp4", "--intrinsics", "calib.yaml"],
+    "ct-mesh": ["ct.stl"],
+    "register": ["cloud.ply", "--ct", "ct_mesh.ply"],
+    "errormap": ["cloud.ply"],
+}
+
+
+@pytest.mark.parametrize("nested", [False, True], ids=["file", "under-file"])
+@pytest.mark.parametrize("command", sorted(OUT_COMMANDS))
+def test_out_naming_a_file_is_one_line_exit_2(tmp_path, capsys, monkeypatch, command, nested):
+    monkeypatch.chdir(tmp_path)
+    blocker = tmp_path / "results.txt"
+    blocker.write_text("not a folder\n", encoding="utf-8")
+    out = blocker / "run" if nested else blocker
+    assert main([command, *OUT_COMMANDS[command], "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert str(blocker) in err[0] and "is a file, not a folder" in err[0], err[0]
+    assert blocker.read_text(encoding="utf-8") == "not a folder\n"  # untouched
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results.txt"]  # nothing else created
+
+
+def test_out_existing_folder_still_accepted(tmp_path):
+    from pipeline.io_utils import check_output_dir
+
+    check_output_dir(tmp_path)  # an existing folder (a rerun resumes there)
+    check_output_dir(tmp_path / "new" / "deeper")  # a folder to be created
+    check_output_dir(None)
