@@ -45,6 +45,8 @@ def _common(parser: argparse.ArgumentParser, suppress: bool) -> None:
                    help="override one config key, e.g. --set dense.backend=torch (repeatable)")
     g.add_argument("-v", "--verbose", action="count", default=d(0), help="more log output (debug; tracebacks on errors)")
     g.add_argument("-q", "--quiet", action="store_true", default=d(False), help="only warnings and errors")
+    g.add_argument("--wait", action="store_true", default=d(False),
+                   help="when another run is using the run folder, wait for it to finish instead of refusing")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -81,10 +83,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     verbosity = -1 if args.quiet else args.verbose
     setup_logging(verbosity)
-    try:
-        from pipeline.io_utils import check_output_dir
+    from pipeline.runfolder import set_default_wait
 
-        check_output_dir(getattr(args, "out", None))  # every command's --out, before any work
+    set_default_wait(bool(args.wait))  # for main() called twice in one process too
+    try:
         cfg = load_config(args.config, args.overrides)
         return int(args._module.main(args, cfg) or 0)
     except UserError as exc:

@@ -171,8 +171,13 @@ def run_pipeline(
     *,
     stages: list[str] | None = None,
     force: list[str] | None = None,
+    wait: bool | float | None = None,
 ) -> PipelineResult:
     """Run ``stages`` (default: all that the inputs enable) in order into ``run_dir``.
+
+    The run folder is locked meanwhile: while another run holds it this raises
+    :class:`pipeline.runfolder.RunFolderBusy`, or waits (``wait`` True, or at most ``wait`` seconds;
+    None: the process default, the CLI's ``--wait``).
 
     A stage whose fingerprint matches a finished record is skipped. ``force`` reruns the named
     stages and every enabled stage after them.
@@ -183,6 +188,11 @@ def run_pipeline(
         raise UserError(f"--force {unknown[0]}: unknown stage; stages are {', '.join(STAGES)}")
     _check_inputs(inputs, wanted)
     rf = RunFolder(run_dir)
+    with rf.locked(wait=wait):  # one run per run folder at a time (a second refuses or waits)
+        return _run_locked(cfg, inputs, rf, wanted, force)
+
+
+def _run_locked(cfg: Config, inputs: Inputs, rf: RunFolder, wanted: list[str], force: list[str] | None) -> PipelineResult:
     clean_stale_temporaries(rf.root)
     rf.save_config(dump_yaml(cfg))
     forced: set[str] = set()
