@@ -87,6 +87,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     set_default_wait(bool(args.wait))  # for main() called twice in one process too
     try:
+        from pipeline.io_utils import check_output_dir
+
+        check_output_dir(getattr(args, "out", None))  # every command's --out, before any work
         cfg = load_config(args.config, args.overrides)
         return int(args._module.main(args, cfg) or 0)
     except UserError as exc:
