@@ -231,6 +231,58 @@ sfm:
   # extraction numbers the images in the order the threads finish, and threaded bundle
   # adjustment sums in a varying order. False: everything with ``num_threads``.
   deterministic: true
+# Stage 2b: navigation-tracker poses (metric scale, registration prior); runs with --tracker.
+tracker:
+  # Tracker pose CSV ('' = none; ``endorecon run --tracker FILE`` sets it). One row per sample:
+  # ``frame`` (source frame index) or ``time_s``/``time_ms``/``time_us`` (tracker clock), then
+  # ``x y z qw qx qy qz`` or ``m00 .. m33`` (4x4 row-major, or the first 12): the pose
+  # ``T_tracker_from_sensor``.
+  poses_file: ''
+  # 4x4 rigid ``T_sensor_from_camera`` (text, 4 rows of 4 numbers; OpenCV camera axes), '' = the
+  # sensor is the camera (identity).
+  hand_eye_file: ''
+  # 4x4 rigid ``T_ct_from_tracker`` (text; e.g. from fiducial registration), '' = unknown (no
+  # registration prior).
+  ct_from_tracker_file: ''
+  # Units of the tracker positions and of the translations of both 4x4 files: 'mm', 'cm' or 'm'
+  # (a ``# units: X`` comment line in the CSV overrides it).
+  units: mm
+  # Pairing of tracker samples with keyframes: 'index' (the CSV's ``frame`` column is the source
+  # frame index), 'timestamp' (interpolated at the frame times: linear position, slerp rotation),
+  # 'auto' (whichever column the CSV has).
+  match: auto
+  # Frame rate of the video for timestamp matching, frames/s (0 = read it from the video).
+  frame_rate_hz: 0.0
+  # Tracker-clock time of source frame 0, s: frame i is at ``time_offset_s + i / frame_rate_hz``.
+  time_offset_s: 0.0
+  # A frame whose two bracketing tracker samples are further apart than this is not matched
+  # (a dropout of the tracker), s.
+  max_gap_s: 0.25
+  # Fail (exit 2) when fewer than this fraction of the registered keyframes get a tracker pose
+  # (the clocks do not overlap).
+  min_matched_fraction: 0.5
+  # Stated accuracy of the tracked camera positions, RMS 3-D, mm (sets the fit's weights, its
+  # outlier test and the prior's tolerance).
+  accuracy_mm: 0.5
+  # Stated accuracy of the tracked orientations, RMS angle, degrees.
+  accuracy_deg: 0.5
+  # Stated accuracy of ``T_ct_from_tracker`` (fiducial registration error near the anatomy), mm.
+  ct_from_tracker_accuracy_mm: 2.0
+  # Stated rotation accuracy of ``T_ct_from_tracker``, degrees.
+  ct_from_tracker_accuracy_deg: 3.0
+  # A tracker whose inlier RMS residual against the SfM camera centres exceeds this (after the
+  # similarity fit) disagrees with the images: reported, its scale and prior are not used, mm.
+  max_residual_mm: 2.0
+  # The same bound for the median orientation residual, degrees.
+  max_rotation_residual_deg: 3.0
+  # A fit that keeps fewer than this fraction of the matched keyframes as inliers is not trusted.
+  min_inlier_fraction: 0.7
+  # A sample is an outlier when its residual exceeds this many robust RMS (at least the stated
+  # accuracy) of the inliers.
+  outlier_k: 4.0
+  # Pass ``T_ct_from_tracker`` composed with the tracker similarity to the registration as its
+  # initial transform with a tolerance from the stated accuracies (when the tracker is trusted).
+  use_prior: true
 # Stage 3: dense multi-view stereo and surface.
 dense:
   # 'auto' (COLMAP PatchMatch where pycolmap has CUDA, else torch plane sweep), 'colmap' or 'torch'.

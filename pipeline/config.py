@@ -31,6 +31,7 @@ from pipeline.ct.config import CtConfig
 from pipeline.dense.config import DenseConfig
 from pipeline.errors import ConfigError
 from pipeline.frames.config import FramesConfig
+from pipeline.nav.config import TrackerConfig
 from pipeline.phantom.config import PhantomConfig
 from pipeline.register.config import RegisterConfig
 from pipeline.report.config import ReportConfig
@@ -61,6 +62,8 @@ class Config:
     """Stage 1: keyframes, masks, undistortion."""
     sfm: SfmConfig = field(default_factory=SfmConfig)
     """Stage 2: structure from motion."""
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    """Stage 2b: navigation-tracker poses (metric scale, registration prior); runs with --tracker."""
     dense: DenseConfig = field(default_factory=DenseConfig)
     """Stage 3: dense multi-view stereo and surface."""
     ct: CtConfig = field(default_factory=CtConfig)

@@ -23,7 +23,7 @@ from pipeline.runfolder import RunFolder, clean_stale_temporaries, fingerprint
 
 log = get_logger(__name__)
 
-STAGES = ("frames", "sfm", "dense", "ct", "register", "evaluate", "report")
+STAGES = ("frames", "sfm", "tracker", "dense", "ct", "register", "evaluate", "report")
 
 
 @dataclass
@@ -40,6 +40,12 @@ class Inputs:
     """CT mesh file(s) or a CT volume (file, or DICOM folder); empty = no registration."""
     ground_truth: Path | None = None
     """A phantom folder whose ground truth is used to measure accuracy (optional)."""
+    tracker: Path | None = None
+    """Navigation-tracker pose CSV (optional; see :mod:`pipeline.nav.tracker_io`)."""
+    hand_eye: Path | None = None
+    """4x4 rigid ``T_sensor_from_camera`` of the tracker's sensor (optional; identity)."""
+    ct_from_tracker: Path | None = None
+    """4x4 rigid ``T_ct_from_tracker`` (optional; gives the registration a prior)."""
 
 
 @dataclass
@@ -78,11 +84,20 @@ def _ct(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
     return ct.run(cfg.ct, source=source, out_dir=out)
 
 
+def _tracker(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
+    from pipeline.nav.stage import run
+
+    return run(cfg.tracker, frames_dir=rf.stage_dir("frames"), sfm_dir=rf.stage_dir("sfm"), poses=inp.tracker,
+               hand_eye=inp.hand_eye, ct_from_tracker=inp.ct_from_tracker, source=inp.source, out_dir=out)
+
+
 def _register(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
     from pipeline import register
 
+    prior = rf.stage_dir("tracker") / "prior.json"  # written only for a trusted tracker with T_ct_from_tracker
     return register.run(
-        cfg.register, cloud=rf.stage_dir("dense") / "cloud.ply", ct_mesh=rf.stage_dir("ct") / "ct_mesh.ply", out_dir=out
+        cfg.register, cloud=rf.stage_dir("dense") / "cloud.ply", ct_mesh=rf.stage_dir("ct") / "ct_mesh.ply", out_dir=out,
+        init=prior if inp.tracker is not None and prior.is_file() else None,
     )
 
 
@@ -122,10 +137,13 @@ SPECS: dict[str, StageSpec] = {
         StageSpec("frames", (), lambda i: {"source": i.source, "intrinsics": i.intrinsics, **({"mask": i.mask} if i.mask else {})},
                   lambda c: to_dict(c.frames), ("frames.json", "camera.yaml"), _frames),
         StageSpec("sfm", ("frames",), lambda i: {}, lambda c: to_dict(c.sfm), ("cameras.json", "sfm.json"), _sfm),
+        StageSpec("tracker", ("frames", "sfm"), lambda i: {"poses": i.tracker, "hand_eye": i.hand_eye,
+                                                           "ct_from_tracker": i.ct_from_tracker},
+                  lambda c: to_dict(c.tracker), ("tracker.json",), _tracker, enabled=lambda i: i.tracker is not None),
         StageSpec("dense", ("frames", "sfm"), lambda i: {}, lambda c: to_dict(c.dense), ("cloud.ply", "dense.json"), _dense),
         StageSpec("ct", (), lambda i: {f"ct{k}": p for k, p in enumerate(i.ct)}, lambda c: to_dict(c.ct),
                   ("ct_mesh.ply", "ct.json"), _ct, enabled=lambda i: bool(i.ct)),
-        StageSpec("register", ("dense", "ct"), lambda i: {}, lambda c: {**to_dict(c.register), "seed": c.run.seed},
+        StageSpec("register", ("dense", "ct", "tracker"), lambda i: {}, lambda c: {**to_dict(c.register), "seed": c.run.seed},
                   ("registration.json", "register.json"), _register, enabled=lambda i: bool(i.ct)),
         StageSpec("evaluate", ("sfm", "dense", "ct", "register"), lambda i: {"ground_truth": i.ground_truth},
                   lambda c: {}, ("evaluate.json",), _evaluate, enabled=lambda i: i.ground_truth is not None),
@@ -154,7 +172,10 @@ def _check_inputs(inp: Inputs, stages: list[str]) -> None:
     for key, path, hint in (("video or image folder", inp.source, "check the path"),
                             ("intrinsics file", inp.intrinsics, "pass --intrinsics calib.yaml"),
                             ("mask image", inp.mask, "check --mask"),
-                            ("ground truth folder", inp.ground_truth, "check --ground-truth (a phantom folder)")):
+                            ("ground truth folder", inp.ground_truth, "check --ground-truth (a phantom folder)"),
+                            ("tracker file", inp.tracker, "check --tracker poses.csv"),
+                            ("hand-eye file", inp.hand_eye, "check --hand-eye T.txt"),
+                            ("T_ct_from_tracker file", inp.ct_from_tracker, "check --ct-from-tracker T.txt")):
         if path is not None and not Path(path).exists():
             raise InputError(f"{key} {path} not found; {hint}")
     for path in inp.ct:

@@ -18,6 +18,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mask", type=Path, help="fixed field-of-view mask image (white = valid)")
     p.add_argument("--ground-truth", type=Path, metavar="PHANTOM_DIR", help="phantom folder: measure accuracy against its ground truth")
     p.add_argument("--out", type=Path, required=True, metavar="runs/NAME", help="run folder (created; a rerun resumes)")
+    p.add_argument("--tracker", type=Path, metavar="poses.csv",
+                   help="navigation-tracker poses of the endoscope (CSV: frame or time_s, x y z qw qx qy qz or m00..m33; "
+                        "default: tracker.poses_file): metric scale, and with --ct-from-tracker a registration prior")
+    p.add_argument("--hand-eye", type=Path, metavar="T.txt", help="4x4 rigid T_sensor_from_camera (default: tracker.hand_eye_file)")
+    p.add_argument("--ct-from-tracker", type=Path, metavar="T.txt",
+                   help="4x4 rigid T_ct_from_tracker, e.g. from fiducials (default: tracker.ct_from_tracker_file)")
     p.add_argument("--force", action="append", default=[], metavar="STAGE", help="rerun STAGE and what follows (repeatable)")
 
 
@@ -30,6 +36,11 @@ def summarise(result, log) -> None:
         lines.append(f"frames: {sf.get('registered', '?')}/{sf.get('total', fr.get('selected', '?'))} registered")
     if de:
         lines.append(f"dense points: {de.get('num_points', '?')}")
+    tk = s.get("tracker") or {}
+    if tk:
+        trust = "trusted" if tk.get("trusted") else "NOT trusted: " + "; ".join(tk.get("problems", []))
+        lines.append(f"tracker: {tk.get('keyframes_matched', '?')} keyframes, scale {tk.get('scale_mm_per_unit', float('nan')):.5g} "
+                     f"mm/unit, residual {tk.get('residual_rms_mm', float('nan')):.3f} mm RMS ({trust})")
     rg = s.get("register") or {}
     if rg:
         ok = "ok" if rg.get("success") else "FAILED"
@@ -50,6 +61,24 @@ def summarise(result, log) -> None:
     log.info("report: %s", result.report_html)
 
 
+def with_tracker(inputs, args: argparse.Namespace, cfg):
+    """``inputs`` with the tracker files of the command line, else of the ``tracker`` config section."""
+    import dataclasses
+
+    def pick(flag: str, key: str) -> Path | None:
+        value = getattr(args, flag, None) or getattr(cfg.tracker, key)
+        return Path(value) if value else None
+
+    tracker = pick("tracker", "poses_file")
+    if tracker is None:
+        return inputs
+    from pipeline.nav.stage import check_files
+
+    hand_eye, ct_from_tracker = pick("hand_eye", "hand_eye_file"), pick("ct_from_tracker", "ct_from_tracker_file")
+    check_files(cfg.tracker, tracker, hand_eye, ct_from_tracker)  # fail now, not after SfM
+    return dataclasses.replace(inputs, tracker=tracker, hand_eye=hand_eye, ct_from_tracker=ct_from_tracker)
+
+
 def main(args: argparse.Namespace, cfg) -> int:
     from pipeline.log import get_logger
     from pipeline.orchestrate import Inputs, run_pipeline
@@ -60,6 +89,7 @@ def main(args: argparse.Namespace, cfg) -> int:
 
         cfg = apply_overrides(cfg, [f"ct.units={args.units}"])
     inputs = Inputs(source=args.source, intrinsics=args.intrinsics, mask=args.mask, ct=list(args.ct), ground_truth=args.ground_truth)
+    inputs = with_tracker(inputs, args, cfg)
     result = run_pipeline(cfg, inputs, args.out, force=args.force)
     summarise(result, log)
     rg = result.summaries.get("register") or {}

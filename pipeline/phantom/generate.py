@@ -132,6 +132,9 @@ def run(cfg: PhantomConfig, *, out_dir: Path, mesh: list[Path] | None = None, me
         "z forward) to CT coordinates; 4x4 row-major",
         "frames": {n: T.tolist() for n, T in zip(names, poses)},
     })
+    from pipeline.phantom.tracker import write_tracker  # a navigation tracker's record of the path: tracker/
+
+    write_tracker(out_dir, poses, ecfg.fps, cfg.seed)
     depth_path = save_npz(gt / "depth.npz", depth_mm=depth, valid=valid)
     with atomic_path(gt / "centerline_mm.npy") as tmp:
         np.save(tmp, airway.centerline_mm)

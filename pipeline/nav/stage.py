@@ -1,0 +1,215 @@
+"""The ``tracker`` stage: tracker poses of the keyframes -> metric scale, consistency, CT prior.
+
+Frames (all rigid, mm unless named otherwise):
+- ``T_tracker_from_sensor``: a row of the tracker CSV (the sensor on the endoscope);
+- ``T_sensor_from_camera``: the hand-eye calibration (``--hand-eye``), OpenCV camera axes;
+- ``T_ct_from_tracker``: the tracker registered to the CT, e.g. with fiducials (``--ct-from-tracker``);
+- ``cloud``: the SfM/dense frame (arbitrary scale); ``T_tracker_from_cloud`` is the fitted similarity.
+
+Writes into the stage folder ``tracker/``:
+- ``tracker.json``: the summary (matching, scale in mm per SfM unit, residuals, inliers, whether
+  the tracker agrees with the images, and why not);
+- ``cameras_tracked.json``: per keyframe the tracked ``T_tracker_from_camera`` and its residuals;
+- ``T_tracker_from_cloud.json``: the similarity (scale included);
+- ``prior.json`` (when ``T_ct_from_tracker`` is given and the tracker is trusted):
+  ``T_ct_from_cloud = T_ct_from_tracker @ T_tracker_from_cloud`` and its tolerance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import InputError
+from pipeline.geometry import decompose_similarity
+from pipeline.io_utils import read_json, write_json
+from pipeline.log import get_logger
+from pipeline.nav.config import TrackerConfig
+from pipeline.nav.fit import fit_tracker_similarity
+from pipeline.nav.match import match_frames
+from pipeline.nav.tracker_io import read_rigid, read_tracker_csv
+
+log = get_logger(__name__)
+
+
+@dataclass
+class TrackerResult:
+    """Outputs of the ``tracker`` stage."""
+
+    summary_path: Path
+    trusted: bool
+    scale_mm_per_unit: float
+    rms_mm: float
+    prior_path: Path | None
+
+
+def video_frame_rate(source: Path | None) -> float:
+    """Frame rate of a video file (0 when unknown or a folder of images)."""
+    if source is None or not Path(source).is_file():
+        return 0.0
+    import cv2
+
+    cap = cv2.VideoCapture(str(source))
+    try:
+        fps = float(cap.get(cv2.CAP_PROP_FPS)) if cap.isOpened() else 0.0
+    finally:
+        cap.release()
+    return fps if np.isfinite(fps) and fps > 0 else 0.0
+
+
+def keyframe_cameras(frames_dir: Path, sfm_dir: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """(names, source frame indices (M,), T_world_from_cam (M,4,4)) of the registered keyframes."""
+    cams = read_json(Path(sfm_dir) / "cameras.json")
+    index: dict[str, int] = {}
+    if (Path(frames_dir) / "frames.json").is_file():
+        frames_info = read_json(Path(frames_dir) / "frames.json")
+        index = {Path(str(r["name"])).stem: int(r["source_index"]) for r in frames_info.get("frames", [])
+                 if isinstance(r, dict) and "source_index" in r}
+    names, src, T = [], [], []
+    for im in cams["images"]:
+        stem = Path(im["name"]).stem
+        if stem not in index:
+            # no frames stage (an imported COLMAP model): the digits of the image name are its index
+            digits = "".join(ch for ch in stem if ch.isdigit())
+            if not digits:
+                continue
+            index[stem] = int(digits)
+        cfw = np.asarray(im["cam_from_world"], np.float64).reshape(4, 4)
+        wfc = np.eye(4)
+        wfc[:3, :3] = cfw[:3, :3].T
+        wfc[:3, 3] = -cfw[:3, :3].T @ cfw[:3, 3]
+        names.append(stem)
+        src.append(index[stem])
+        T.append(wfc)
+    return names, np.asarray(src, np.int64), np.asarray(T, np.float64).reshape(-1, 4, 4)
+
+
+def check_files(cfg: TrackerConfig, poses: Path, hand_eye: Path | None = None, ct_from_tracker: Path | None = None) -> None:
+    """Read the tracker files once up front, so that a bad file fails before the long stages run."""
+    trk = read_tracker_csv(poses, cfg.units)
+    if hand_eye:
+        read_rigid(hand_eye, "hand-eye", trk.units)
+    if ct_from_tracker:
+        read_rigid(ct_from_tracker, "T_ct_from_tracker", trk.units)
+
+
+def prior_tolerance(cfg: TrackerConfig, fit_rms_mm: float, fit_rotation_deg: float, scale_std_rel: float) -> dict:
+    """Tolerance of the prior: three times the stated accuracy of ``T_ct_from_tracker`` plus the fit's own error."""
+    return {
+        "translation_mm": float(3.0 * (cfg.ct_from_tracker_accuracy_mm + fit_rms_mm)),
+        "rotation_deg": float(3.0 * (cfg.ct_from_tracker_accuracy_deg + fit_rotation_deg)),
+        # a ratio >= 1: the scale may be off by this factor either way
+        "scale_ratio": float(1.0 + max(5.0 * scale_std_rel, 0.02)),
+    }
+
+
+def run(
+    cfg: TrackerConfig,
+    *,
+    frames_dir: Path,
+    sfm_dir: Path,
+    poses: Path,
+    out_dir: Path,
+    hand_eye: Path | None = None,
+    ct_from_tracker: Path | None = None,
+    source: Path | None = None,
+) -> TrackerResult:
+    """Match the tracker's poses to the registered keyframes and fit the metric similarity.
+
+    Raises:
+        InputError: unreadable files, a non-rigid 4x4, or clocks that do not overlap.
+    """
+    out_dir = Path(out_dir)
+    trk = read_tracker_csv(poses, cfg.units)
+    units = trk.units
+    T_sensor_from_camera = read_rigid(hand_eye, "hand-eye", units) if hand_eye else np.eye(4)
+    T_ct_from_tracker = read_rigid(ct_from_tracker, "T_ct_from_tracker", units) if ct_from_tracker else None
+    names, src, T_world_from_cam = keyframe_cameras(frames_dir, sfm_dir)
+    if len(names) < 3:
+        raise InputError(f"{sfm_dir / 'cameras.json'} has {len(names)} registered keyframes; the tracker fit needs 3")
+    fps = cfg.frame_rate_hz if cfg.frame_rate_hz > 0 else video_frame_rate(source)
+    m = match_frames(trk, src, mode=cfg.match, frame_rate_hz=fps, time_offset_s=cfg.time_offset_s,
+                     max_gap_s=cfg.max_gap_s)
+    frac = len(m.indices) / len(names)
+    if frac < cfg.min_matched_fraction or len(m.indices) < 3:
+        if trk.key_kind == "time":
+            t_frames = cfg.time_offset_s + src / fps
+            span = (f"covers t=[{trk.keys[0]:.3f}, {trk.keys[-1]:.3f}] s but the keyframes are at "
+                    f"[{t_frames.min():.3f}, {t_frames.max():.3f}] s on the tracker clock "
+                    f"(tracker.time_offset_s={cfg.time_offset_s:g}, {fps:g} frames/s); set tracker.time_offset_s "
+                    "to the tracker time of video frame 0")
+        else:
+            span = (f"covers frames {int(trk.keys[0])}..{int(trk.keys[-1])} but the keyframes are source frames "
+                    f"{int(src.min())}..{int(src.max())}")
+        raise InputError(f"tracker file {trk.path}: the clocks do not overlap: it {span} "
+                         f"({len(m.indices)} of {len(names)} keyframes matched)")
+    T_trk_cam = m.T_tracker_from_sensor @ T_sensor_from_camera
+    wfc = T_world_from_cam[m.indices]
+    try:
+        fit = fit_tracker_similarity(wfc[:, :3, 3], wfc[:, :3, :3], T_trk_cam[:, :3, 3], T_trk_cam[:, :3, :3],
+                                     accuracy_mm=cfg.accuracy_mm, accuracy_deg=cfg.accuracy_deg, outlier_k=cfg.outlier_k)
+    except ValueError as exc:
+        raise InputError(f"tracker file {trk.path}: {exc}") from exc
+    inlier_frac = float(fit.inliers.mean())
+    problems = []
+    if fit.rms_mm > cfg.max_residual_mm:
+        problems.append(f"camera centres disagree with the images by {fit.rms_mm:.2f} mm RMS (> tracker.max_residual_mm "
+                        f"{cfg.max_residual_mm:g})")
+    if fit.median_rotation_deg > cfg.max_rotation_residual_deg:
+        problems.append(f"orientations disagree by {fit.median_rotation_deg:.2f} deg median (> "
+                        f"tracker.max_rotation_residual_deg {cfg.max_rotation_residual_deg:g}); check the hand-eye file")
+    if inlier_frac < cfg.min_inlier_fraction:
+        problems.append(f"only {100 * inlier_frac:.0f} % of the keyframes are inliers (< {100 * cfg.min_inlier_fraction:.0f} %)")
+    trusted = not problems
+    s, R, t = decompose_similarity(fit.T_tracker_from_sfm)
+    summary = {
+        "poses_file": str(trk.path),
+        "hand_eye_file": str(hand_eye) if hand_eye else None,
+        "ct_from_tracker_file": str(ct_from_tracker) if ct_from_tracker else None,
+        "input_units": units,
+        "match": "index" if trk.key_kind == "frame" else "timestamp",
+        "frame_rate_hz": fps if trk.key_kind == "time" else None,
+        "time_offset_s": cfg.time_offset_s if trk.key_kind == "time" else None,
+        "samples": int(len(trk.keys)),
+        "keyframes_registered": len(names),
+        "keyframes_matched": int(len(m.indices)),
+        "unmatched": {names[i]: why for i, why in m.unmatched.items()},
+        "scale_mm_per_unit": s,
+        "scale_std_rel": fit.scale_std_rel,
+        "residual_rms_mm": fit.rms_mm,
+        "residual_max_mm": float(fit.position_residual_mm[fit.inliers].max()),
+        "rotation_residual_median_deg": fit.median_rotation_deg,
+        "inliers": int(fit.inliers.sum()),
+        "inlier_fraction": inlier_frac,
+        "outliers": [names[m.indices[i]] for i in np.flatnonzero(~fit.inliers)],
+        "trusted": trusted,
+        "problems": problems,
+        "T_tracker_from_cloud": fit.T_tracker_from_sfm,
+        "units": "mm; cloud = SfM frame",
+    }
+    write_json(out_dir / "T_tracker_from_cloud.json", {"T_tracker_from_cloud": fit.T_tracker_from_sfm, "scale_mm_per_unit": s,
+                                                       "trusted": trusted})
+    write_json(out_dir / "cameras_tracked.json", {
+        "convention": "T_tracker_from_camera = T_tracker_from_sensor @ T_sensor_from_camera; OpenCV camera axes; mm",
+        "frames": [{"name": names[k], "source_index": int(src[k]), "T_tracker_from_camera": T_trk_cam[j],
+                    "position_residual_mm": float(fit.position_residual_mm[j]),
+                    "rotation_residual_deg": float(fit.rotation_residual_deg[j]), "inlier": bool(fit.inliers[j])}
+                   for j, k in enumerate(m.indices)],
+    })
+    prior_path = None
+    if T_ct_from_tracker is not None:
+        T_prior = T_ct_from_tracker @ fit.T_tracker_from_sfm
+        tol = prior_tolerance(cfg, fit.rms_mm, fit.median_rotation_deg, fit.scale_std_rel)
+        summary["prior"] = {"T_ct_from_cloud": T_prior, "tolerance": tol, "used": bool(trusted and cfg.use_prior)}
+        if trusted and cfg.use_prior:
+            prior_path = write_json(out_dir / "prior.json", {"T_ct_from_cloud": T_prior, "tolerance": tol,
+                                                             "source": "T_ct_from_tracker @ T_tracker_from_cloud"})
+    summary_path = write_json(out_dir / "tracker.json", summary)
+    if trusted:
+        log.info("tracker: %d of %d keyframes matched, scale %.5g mm/unit (+-%.2f %%), residual %.3f mm RMS, %.2f deg",
+                 len(m.indices), len(names), s, 100 * fit.scale_std_rel, fit.rms_mm, fit.median_rotation_deg)
+    else:
+        log.warning("tracker NOT trusted (%s); its scale and prior are not used", "; ".join(problems))
+    return TrackerResult(summary_path, trusted, s, fit.rms_mm, prior_path)
