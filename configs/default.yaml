@@ -2,12 +2,6 @@
 # Copy the sections you want to change into your own YAML and pass it with --config FILE,
 # or override single keys with --set section.key=value.
 
-# Run-wide settings.
-run:
-  # CPU threads for the heavy stages (0 = all cores). Does not change results.
-  threads: 0
-  # Random seed shared by every stochastic step (sampling, RANSAC, initial rotations).
-  seed: 0
 # Digital phantom (``endorecon phantom`` and ``endorecon demo``).
 phantom:
   # Random seed; the same seed gives the same phantom bit for bit.

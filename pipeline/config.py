@@ -41,21 +41,9 @@ DEFAULTS_YAML = Path(__file__).resolve().parent.parent / "configs" / "default.ya
 
 
 @dataclass
-class RunConfig:
-    """Settings that apply to the whole run."""
-
-    threads: int = 0
-    """CPU threads for the heavy stages (0 = all cores). Does not change results."""
-    seed: int = 0
-    """Random seed shared by every stochastic step (sampling, RANSAC, initial rotations)."""
-
-
-@dataclass
 class Config:
     """The whole pipeline's configuration, one section per stage."""
 
-    run: RunConfig = field(default_factory=RunConfig)
-    """Run-wide settings."""
     phantom: PhantomConfig = field(default_factory=PhantomConfig)
     """Digital phantom (``endorecon phantom`` and ``endorecon demo``)."""
     frames: FramesConfig = field(default_factory=FramesConfig)

@@ -143,7 +143,7 @@ SPECS: dict[str, StageSpec] = {
         StageSpec("dense", ("frames", "sfm"), lambda i: {}, lambda c: to_dict(c.dense), ("cloud.ply", "dense.json"), _dense),
         StageSpec("ct", (), lambda i: {f"ct{k}": p for k, p in enumerate(i.ct)}, lambda c: to_dict(c.ct),
                   ("ct_mesh.ply", "ct.json"), _ct, enabled=lambda i: bool(i.ct)),
-        StageSpec("register", ("dense", "ct", "tracker"), lambda i: {}, lambda c: {**to_dict(c.register), "seed": c.run.seed},
+        StageSpec("register", ("dense", "ct", "tracker"), lambda i: {}, lambda c: to_dict(c.register),
                   ("registration.json", "register.json"), _register, enabled=lambda i: bool(i.ct)),
         StageSpec("evaluate", ("sfm", "dense", "ct", "register"), lambda i: {"ground_truth": i.ground_truth},
                   lambda c: {}, ("evaluate.json",), _evaluate, enabled=lambda i: i.ground_truth is not None),

@@ -52,7 +52,7 @@ def test_missing_config_file_one_line(tmp_path):
 
 
 def test_global_options_after_subcommand(capsys):
-    assert main(["config", "--set", "run.seed=42"]) == 0
+    assert main(["config", "--set", "register.seed=42"]) == 0
     assert "seed: 42" in capsys.readouterr().out
 
 

@@ -41,10 +41,10 @@ def test_every_field_has_a_docstring():
 
 def test_yaml_file_partial_and_overrides_win(tmp_path):
     p = tmp_path / "c.yaml"
-    p.write_text("register:\n  max_iterations: 7\nrun:\n  seed: 3\n")
-    cfg = load_config(p, ["run.seed=11"])
+    p.write_text("register:\n  max_iterations: 7\nphantom:\n  seed: 3\n")
+    cfg = load_config(p, ["phantom.seed=11"])
     assert cfg.register.max_iterations == 7
-    assert cfg.run.seed == 11
+    assert cfg.phantom.seed == 11
     assert cfg.dense == Config().dense  # untouched sections keep defaults
 
 
@@ -71,10 +71,10 @@ def test_unknown_key_names_the_key():
 @pytest.mark.parametrize(
     "item, key",
     [
-        ("run.seed=abc", "run.seed"),
-        ("run.seed=1.5", "run.seed"),
-        ("run.seed=true", "run.seed"),
-        ("run=3", "run"),
+        ("phantom.seed=abc", "phantom.seed"),
+        ("phantom.seed=1.5", "phantom.seed"),
+        ("phantom.seed=true", "phantom.seed"),
+        ("phantom=3", "phantom"),
     ],
 )
 def test_wrong_type_names_the_key(item, key):
@@ -109,7 +109,7 @@ def test_bad_yaml_file(tmp_path):
 
 
 def test_dump_round_trip():
-    cfg = apply_overrides(Config(), ["run.seed=5", "register.max_iterations=9"])
+    cfg = apply_overrides(Config(), ["phantom.seed=5", "register.max_iterations=9"])
     back = from_dict(Config, yaml.safe_load(dump_yaml(cfg)))
     assert back == cfg
     assert to_dict(back) == to_dict(cfg)
