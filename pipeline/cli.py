@@ -25,6 +25,7 @@ COMMANDS: dict[str, str] = {
     "ct-mesh": "pipeline.ct.cli",
     "register": "pipeline.register.cli",
     "errormap": "pipeline.report.cli",
+    "export": "pipeline.export.cli",
     "config": "pipeline.config_cli",
 }
 

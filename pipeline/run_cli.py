@@ -75,7 +75,7 @@ def with_tracker(inputs, args: argparse.Namespace, cfg):
     from pipeline.nav.stage import check_files
 
     hand_eye, ct_from_tracker = pick("hand_eye", "hand_eye_file"), pick("ct_from_tracker", "ct_from_tracker_file")
-    check_files(cfg.tracker, tracker, hand_eye, ct_from_tracker)  # fail now, not after SfM
+    check_files(cfg.tracker, tracker, hand_eye, ct_from_tracker, inputs.source)  # fail now, not after SfM
     return dataclasses.replace(inputs, tracker=tracker, hand_eye=hand_eye, ct_from_tracker=ct_from_tracker)
 
 

@@ -86,13 +86,45 @@ def keyframe_cameras(frames_dir: Path, sfm_dir: Path) -> tuple[list[str], np.nda
     return names, np.asarray(src, np.int64), np.asarray(T, np.float64).reshape(-1, 4, 4)
 
 
-def check_files(cfg: TrackerConfig, poses: Path, hand_eye: Path | None = None, ct_from_tracker: Path | None = None) -> None:
-    """Read the tracker files once up front, so that a bad file fails before the long stages run."""
+def video_frame_count(source: Path | None) -> int:
+    """Number of frames of a video file (0 when unknown), or of images in a folder."""
+    if source is None or not Path(source).exists():
+        return 0
+    from pipeline.frames.stage import FrameSource
+
+    try:
+        src = FrameSource(Path(source))
+    except InputError:
+        return 0
+    return int(getattr(src, "_count_hint", 0)) if src.is_video else len(src.paths)
+
+
+def check_files(cfg: TrackerConfig, poses: Path, hand_eye: Path | None = None, ct_from_tracker: Path | None = None,
+                source: Path | None = None) -> None:
+    """Read the tracker files once up front, so that a bad file (or clocks that cannot overlap with
+    the video's) fails before the long stages run; :class:`InputError` naming the file."""
     trk = read_tracker_csv(poses, cfg.units)
     if hand_eye:
         read_rigid(hand_eye, "hand-eye", trk.units)
     if ct_from_tracker:
         read_rigid(ct_from_tracker, "T_ct_from_tracker", trk.units)
+    n = video_frame_count(source)
+    if n <= 0:
+        return
+    if trk.key_kind == "frame":
+        if trk.keys[-1] < 0 or trk.keys[0] > n - 1:
+            raise InputError(f"tracker file {trk.path}: the clocks do not overlap: it covers frames "
+                             f"{int(trk.keys[0])}..{int(trk.keys[-1])} but {source} has frames 0..{n - 1}")
+        return
+    fps = cfg.frame_rate_hz if cfg.frame_rate_hz > 0 else video_frame_rate(source)
+    if fps <= 0:
+        return
+    t0, t1 = cfg.time_offset_s, cfg.time_offset_s + (n - 1) / fps
+    if trk.keys[-1] < t0 or trk.keys[0] > t1:
+        raise InputError(f"tracker file {trk.path}: the clocks do not overlap: it covers t=[{trk.keys[0]:.3f}, "
+                         f"{trk.keys[-1]:.3f}] s but the video {source} spans [{t0:.3f}, {t1:.3f}] s on the tracker clock "
+                         f"(tracker.time_offset_s={cfg.time_offset_s:g}); set tracker.time_offset_s to the tracker time "
+                         "of video frame 0")
 
 
 def prior_tolerance(cfg: TrackerConfig, fit_rms_mm: float, fit_rotation_deg: float, scale_std_rel: float) -> dict:
