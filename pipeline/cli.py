@@ -90,7 +90,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         from pipeline.io_utils import check_output_dir
 
-        check_output_dir(getattr(args, "out", None))  # every command's --out, before any work
+        for dest, option in (("out", "--out"), ("slicer", "--slicer")):  # every command's output folder, before any work
+            check_output_dir(getattr(args, dest, None), option)
         cfg = load_config(args.config, args.overrides)
         return int(args._module.main(args, cfg) or 0)
     except UserError as exc:

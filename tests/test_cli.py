@@ -88,6 +88,7 @@ OUT_COMMANDS = {
     "ct-mesh": ["ct.stl"],
     "register": ["cloud.ply", "--ct", "ct_mesh.ply"],
     "errormap": ["cloud.ply"],
+    "export": ["runs/x", "--slicer"],  # its output folder option is --slicer
 }
 
 
@@ -98,7 +99,9 @@ def test_out_naming_a_file_is_one_line_exit_2(tmp_path, capsys, monkeypatch, com
     blocker = tmp_path / "results.txt"
     blocker.write_text("not a folder\n", encoding="utf-8")
     out = blocker / "run" if nested else blocker
-    assert main([command, *OUT_COMMANDS[command], "--out", str(out)]) == 2
+    args = OUT_COMMANDS[command]
+    args = [*args, str(out)] if args[-1:] == ["--slicer"] else [*args, "--out", str(out)]
+    assert main([command, *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1, err
     assert str(blocker) in err[0] and "is a file, not a folder" in err[0], err[0]
