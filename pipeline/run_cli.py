@@ -93,6 +93,10 @@ def main(args: argparse.Namespace, cfg) -> int:
     result = run_pipeline(cfg, inputs, args.out, force=args.force)
     summarise(result, log)
     rg = result.summaries.get("register") or {}
+    if rg.get("success", False) and (result.run_dir / "sfm" / "cameras.json").is_file():
+        from pipeline.export.slicer import write_trajectory  # the camera path in the CT frame, for any other tool
+
+        log.info("camera path in the CT frame: %s", write_trajectory(result.run_dir)[0])
     if args.ct and not rg.get("success", False):
         log.error("registration failed (%s); the report shows the unregistered result", rg.get("failure_reason", "see registration.json"))
         return 3

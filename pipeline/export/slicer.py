@@ -143,6 +143,23 @@ def camera_trajectory(run_dir: Path, T_ct_from_cloud: np.ndarray) -> list[dict]:
     return out
 
 
+def write_trajectory(run_dir: str | Path, T_ct_from_cloud: np.ndarray | None = None, *, source: str = "",
+                     ct_space: str = "") -> tuple[Path, list[dict]]:
+    """Write ``RUN/trajectory/T_ct_from_camera.json`` (every registered keyframe's rigid camera pose in
+    the run's CT frame, mm); ``T_ct_from_cloud`` defaults to the run's registration."""
+    run_dir = Path(run_dir)
+    if T_ct_from_cloud is None:
+        T_ct_from_cloud, source = _registration(run_dir)
+    traj = camera_trajectory(run_dir, T_ct_from_cloud)
+    path = write_json(run_dir / "trajectory" / "T_ct_from_camera.json", {
+        "convention": "T_ct_from_camera maps OpenCV camera coordinates (x right, y down, z forward, mm) to the "
+                      "run's CT frame (that of ct/ct_mesh.ply); rigid; 4x4 row-major",
+        "source": source, "ct_space": ct_space or "the run's CT frame",
+        "frames": traj,
+    })
+    return path, traj
+
+
 def markups_curve(name: str, positions_lps: np.ndarray, orientations_lps: np.ndarray, labels: list[str],
                   descriptions: list[str]) -> dict:
     """A Slicer markups JSON (schema v1.0.3) holding one open curve through the given points (LPS, mm).
@@ -280,13 +297,7 @@ def export_slicer(run_dir: str | Path, out_dir: str | Path, *, ct_space: str = "
                                                                normals=c.normals, point_scalars=dict(c.scalars))
 
     if (run_dir / "sfm" / "cameras.json").is_file():
-        traj = camera_trajectory(run_dir, T_ct_from_cloud)
-        res.trajectory_json = write_json(run_dir / "trajectory" / "T_ct_from_camera.json", {
-            "convention": "T_ct_from_camera maps OpenCV camera coordinates (x right, y down, z forward, mm) to the "
-                          "run's CT frame (that of ct/ct_mesh.ply); rigid; 4x4 row-major",
-            "source": source, "ct_space": ct_space,
-            "frames": traj,
-        })
+        res.trajectory_json, traj = write_trajectory(run_dir, T_ct_from_cloud, source=source, ct_space=ct_space)
         T_lps = np.array([T_lps_from_ct @ f["T_ct_from_camera"] for f in traj]).reshape(-1, 4, 4)
         names = [f["name"] for f in traj]
         descr = [f"source frame {f['source_index']}" if f["source_index"] is not None else "" for f in traj]
@@ -308,5 +319,5 @@ def export_slicer(run_dir: str | Path, out_dir: str | Path, *, ct_space: str = "
     return res
 
 
-__all__ = ["SlicerExport", "export_slicer", "markups_curve", "read_vtp_polydata", "write_itk_transform",
+__all__ = ["SlicerExport", "export_slicer", "write_trajectory", "markups_curve", "read_vtp_polydata", "write_itk_transform",
            "camera_trajectory", "MARKUPS_SCHEMA", "LPS_FROM_RAS"]

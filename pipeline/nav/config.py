@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 
 @dataclass
@@ -20,10 +21,10 @@ class TrackerConfig:
     ct_from_tracker_file: str = ""
     """4x4 rigid ``T_ct_from_tracker`` (text; e.g. from fiducial registration), '' = unknown (no
     registration prior)."""
-    units: str = "mm"
+    units: Literal["mm", "cm", "m"] = "mm"
     """Units of the tracker positions and of the translations of both 4x4 files: 'mm', 'cm' or 'm'
     (a ``# units: X`` comment line in the CSV overrides it)."""
-    match: str = "auto"
+    match: Literal["auto", "index", "timestamp"] = "auto"
     """Pairing of tracker samples with keyframes: 'index' (the CSV's ``frame`` column is the source
     frame index), 'timestamp' (interpolated at the frame times: linear position, slerp rotation),
     'auto' (whichever column the CSV has)."""
