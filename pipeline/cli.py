@@ -27,6 +27,8 @@ COMMANDS: dict[str, str] = {
     "errormap": "pipeline.report.cli",
     "export": "pipeline.export.cli",
     "config": "pipeline.config_cli",
+    "batch": "pipeline.batch.cli",
+    "phantom-cohort": "pipeline.batch.phantom_cli",
 }
 
 
