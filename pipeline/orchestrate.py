@@ -46,6 +46,9 @@ class Inputs:
     """4x4 rigid ``T_sensor_from_camera`` of the tracker's sensor (optional; identity)."""
     ct_from_tracker: Path | None = None
     """4x4 rigid ``T_ct_from_tracker`` (optional; gives the registration a prior)."""
+    colmap: Path | None = None
+    """An existing COLMAP workspace (``sparse/0`` or a model folder; ``fused.ply`` or
+    ``stereo/depth_maps`` where present) in place of the frames and sfm stages."""
 
 
 @dataclass
@@ -66,6 +69,10 @@ def _frames(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
 
 
 def _sfm(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
+    if inp.colmap is not None:  # bring your own COLMAP: its model is the sfm stage's output
+        from pipeline.dense.workspace import find_workspace, import_sfm
+
+        return import_sfm(find_workspace(inp.colmap), out)
     from pipeline import sfm
 
     return sfm.run(cfg.sfm, frames_dir=rf.stage_dir("frames"), out_dir=out)
@@ -74,7 +81,8 @@ def _sfm(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
 def _dense(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
     from pipeline import dense
 
-    return dense.run(cfg.dense, frames_dir=rf.stage_dir("frames"), sfm_dir=rf.stage_dir("sfm"), out_dir=out)
+    return dense.run(cfg.dense, frames_dir=rf.stage_dir("frames"), sfm_dir=rf.stage_dir("sfm"), out_dir=out,
+                     colmap=inp.colmap)
 
 
 def _ct(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
@@ -95,9 +103,11 @@ def _register(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
     from pipeline import register
 
     prior = rf.stage_dir("tracker") / "prior.json"  # written only for a trusted tracker with T_ct_from_tracker
+    cams = rf.stage_dir("sfm") / "cameras.json"  # SfM camera centres: camera search and free-space checks
     return register.run(
         cfg.register, cloud=rf.stage_dir("dense") / "cloud.ply", ct_mesh=rf.stage_dir("ct") / "ct_mesh.ply", out_dir=out,
         init=prior if inp.tracker is not None and prior.is_file() else None,
+        cameras=cams if cams.is_file() else None,
     )
 
 
@@ -124,7 +134,21 @@ def _report(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
         surface=surface if surface.exists() else None,
         cameras=rf.stage_dir("sfm") / "cameras.json",
         extra_metrics=extra,
+        run_dirs=_run_dirs(inp, rf),
     )
+
+
+def _run_dirs(inp: Inputs, rf: RunFolder):
+    """Folders the no-CT report reads; with ``--colmap`` the frames are the workspace's images."""
+    from pipeline.report.reconstruction import RunDirs
+
+    frames = rf.stage_dir("frames") if rf.stage_dir("frames").is_dir() else None
+    if inp.colmap is not None:
+        from pipeline.dense.workspace import find_workspace
+
+        images = find_workspace(inp.colmap).images_dir
+        frames = images.parent if images is not None else None
+    return RunDirs(frames, rf.stage_dir("sfm"), rf.stage_dir("dense") if rf.stage_dir("dense").is_dir() else None)
 
 
 def _opt(path: Path | None) -> dict[str, Path]:
@@ -135,8 +159,9 @@ SPECS: dict[str, StageSpec] = {
     s.name: s
     for s in (
         StageSpec("frames", (), lambda i: {"source": i.source, "intrinsics": i.intrinsics, **({"mask": i.mask} if i.mask else {})},
-                  lambda c: to_dict(c.frames), ("frames.json", "camera.yaml"), _frames),
-        StageSpec("sfm", ("frames",), lambda i: {}, lambda c: to_dict(c.sfm), ("cameras.json", "sfm.json"), _sfm),
+                  lambda c: to_dict(c.frames), ("frames.json", "camera.yaml"), _frames, enabled=lambda i: i.colmap is None),
+        StageSpec("sfm", ("frames",), lambda i: {"colmap": i.colmap} if i.colmap is not None else {},
+                  lambda c: to_dict(c.sfm), ("cameras.json", "sfm.json"), _sfm),
         StageSpec("tracker", ("frames", "sfm"), lambda i: {"poses": i.tracker, "hand_eye": i.hand_eye,
                                                            "ct_from_tracker": i.ct_from_tracker},
                   lambda c: to_dict(c.tracker), ("tracker.json",), _tracker, enabled=lambda i: i.tracker is not None),
@@ -181,6 +206,12 @@ def _check_inputs(inp: Inputs, stages: list[str]) -> None:
     for path in inp.ct:
         if not Path(path).exists():
             raise InputError(f"CT {path} not found; pass a mesh (STL/PLY/OBJ/VTK) or a volume (NIfTI/NRRD/MHA/DICOM folder)")
+    if inp.colmap is not None:
+        from pipeline.dense.workspace import check_dense_inputs, find_workspace
+
+        ws = find_workspace(inp.colmap)
+        if "dense" in stages:
+            check_dense_inputs(ws)
     if "frames" in stages and (inp.source is None or inp.intrinsics is None):
         raise UserError("the frames stage needs a video (or image folder) and --intrinsics calib.yaml")
 
@@ -192,6 +223,7 @@ def run_pipeline(
     *,
     stages: list[str] | None = None,
     force: list[str] | None = None,
+    colmap: Path | None = None,
     wait: bool | float | None = None,
 ) -> PipelineResult:
     """Run ``stages`` (default: all that the inputs enable) in order into ``run_dir``.
@@ -201,8 +233,11 @@ def run_pipeline(
     None: the process default, the CLI's ``--wait``).
 
     A stage whose fingerprint matches a finished record is skipped. ``force`` reruns the named
-    stages and every enabled stage after them.
+    stages and every enabled stage after them. ``colmap`` (or ``inputs.colmap``) names an existing
+    COLMAP workspace that replaces the frames and sfm stages.
     """
+    if colmap is not None:
+        inputs = dataclasses.replace(inputs, colmap=Path(colmap))
     wanted = [s for s in (stages or STAGES) if SPECS[s].enabled(inputs)]
     unknown = [s for s in (force or []) if s not in STAGES]
     if unknown:

@@ -9,8 +9,12 @@ HELP = "run frames -> sfm -> dense -> ct -> register -> report on a video (or im
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("source", type=Path, metavar="VIDEO_OR_FOLDER", help="endoscope video (mp4/avi/mkv) or a folder of images")
-    p.add_argument("--intrinsics", type=Path, required=True, metavar="calib.yaml", help="camera calibration YAML")
+    p.add_argument("source", type=Path, nargs="?", metavar="VIDEO_OR_FOLDER",
+                   help="endoscope video (mp4/avi/mkv) or a folder of images (not with --colmap)")
+    p.add_argument("--intrinsics", type=Path, metavar="calib.yaml", help="camera calibration YAML (required without --colmap)")
+    p.add_argument("--colmap", type=Path, metavar="DIR",
+                   help="start from an existing COLMAP workspace instead of the video: sparse/0 (or a model folder), "
+                        "and its fused.ply or stereo/depth_maps where present")
     p.add_argument("--ct", type=Path, action="append", default=[], metavar="CT",
                    help="CT mesh (STL/PLY/OBJ/VTK) or volume (NIfTI/NRRD/MHA/DICOM folder); repeat to merge meshes; "
                         "omit to stop after the reconstruction")
@@ -88,7 +92,16 @@ def main(args: argparse.Namespace, cfg) -> int:
         from pipeline.config import apply_overrides
 
         cfg = apply_overrides(cfg, [f"ct.units={args.units}"])
-    inputs = Inputs(source=args.source, intrinsics=args.intrinsics, mask=args.mask, ct=list(args.ct), ground_truth=args.ground_truth)
+    if args.colmap is None and (args.source is None or args.intrinsics is None):
+        from pipeline.errors import UserError
+
+        raise UserError("give a video (or image folder) and --intrinsics calib.yaml, or --colmap DIR")
+    if args.colmap is not None and args.source is not None:
+        from pipeline.errors import UserError
+
+        raise UserError(f"--colmap {args.colmap} replaces the video {args.source}: give one of them")
+    inputs = Inputs(source=args.source, intrinsics=args.intrinsics, mask=args.mask, ct=list(args.ct),
+                    ground_truth=args.ground_truth, colmap=args.colmap)
     inputs = with_tracker(inputs, args, cfg)
     result = run_pipeline(cfg, inputs, args.out, force=args.force)
     summarise(result, log)

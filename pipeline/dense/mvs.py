@@ -12,6 +12,7 @@ with neighbouring depth maps, and fused into one cloud of consistently seen poin
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import cv2
@@ -19,7 +20,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipeline.dense.views import SparseModel, View
+from pipeline.dense.views import VIEW_CACHE, SparseModel, View
 
 
 def box(x: torch.Tensor, k: int) -> torch.Tensor:
@@ -81,30 +82,44 @@ class SweepLevel:
         self.h, self.w = max(8, int(round(h0 * scale))), max(8, int(round(w0 * scale)))
         sx, sy = self.w / w0, self.h / h0
         self.K = []
-        self.gray, self.mask, self.padded = [], [], []
         for v in model.views:
             K = v.K.copy()
             K[0] *= sx
             K[1] *= sy
             self.K.append(K)
-            g, m = v.gray, v.mask.astype(np.float32)
-            if (self.w, self.h) != (w0, h0):
-                g = cv2.resize(g, (self.w, self.h), interpolation=cv2.INTER_AREA)
-                m = cv2.resize(m, (self.w, self.h), interpolation=cv2.INTER_AREA)
-            valid = m > 0.999
-            self.gray.append(torch.from_numpy(np.ascontiguousarray(g)).to(device))
-            self.mask.append(torch.from_numpy(valid).to(device))
-            pad = np.zeros((2, self.h + 2, self.w + 2), np.float32)
-            pad[0, 1:-1, 1:-1] = np.where(valid, g, 0)
-            pad[1, 1:-1, 1:-1] = valid
-            self.padded.append(torch.from_numpy(pad).to(device)[None])
         self.pix = pixel_grid(self.h, self.w, device)
         self._stats: dict = {}
+        self._tensors: OrderedDict[int, tuple] = OrderedDict()  # least recently used first
+
+    def tensors(self, i: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(grey (H, W), valid (H, W) bool, padded (1, 2, H+2, W+2)) of view ``i`` at this level.
+
+        Made on first use and kept for the ``VIEW_CACHE`` most recently used views only, so the
+        memory does not grow with the number of views.
+        """
+        if i in self._tensors:
+            self._tensors.move_to_end(i)
+            return self._tensors[i]
+        g, m = self.model.views[i].gray, self.model.views[i].mask.astype(np.float32)
+        h0, w0 = self.model.views[i].shape
+        if (self.w, self.h) != (w0, h0):
+            g = cv2.resize(g, (self.w, self.h), interpolation=cv2.INTER_AREA)
+            m = cv2.resize(m, (self.w, self.h), interpolation=cv2.INTER_AREA)
+        valid = m > 0.999
+        pad = np.zeros((2, self.h + 2, self.w + 2), np.float32)
+        pad[0, 1:-1, 1:-1] = np.where(valid, g, 0)
+        pad[1, 1:-1, 1:-1] = valid
+        out = (torch.from_numpy(np.ascontiguousarray(g)).to(self.device), torch.from_numpy(valid).to(self.device),
+               torch.from_numpy(pad).to(self.device)[None])
+        self._tensors[i] = out
+        while len(self._tensors) > VIEW_CACHE:
+            self._tensors.popitem(last=False)
+        return out
 
     def ref_stats(self, r: int):
         """(image, window mean, window variance) of view ``r``, each (1, H, W)."""
         if r not in self._stats:
-            I = self.gray[r][None]
+            I = self.tensors(r)[0][None]
             mu = box(I, self.window)
             var = (box(I * I, self.window) - mu * mu).clamp_min(0)
             self._stats = {r: (I, mu, var)}
@@ -130,7 +145,7 @@ class SweepLevel:
         inv = invd.reshape(D, -1, 1)  # (D, HW or 1, 1)
         z = (a[2][None, :, None] + inv * b[2]).clamp_(min=1e-6)  # behind the camera -> far outside
         grid = (a[:2].T.contiguous()[None] + inv * b[:2]).div_(z).contiguous()  # (D, HW, 2)
-        S = F.grid_sample(self.padded[s], grid.view(1, D * h, w, 2), mode="bilinear", padding_mode="zeros", align_corners=False)
+        S = F.grid_sample(self.tensors(s)[2], grid.view(1, D * h, w, 2), mode="bilinear", padding_mode="zeros", align_corners=False)
         invalid = (S[0, 1] < 0.999).view(D, h, w)
         S = S[0, 0].view(D, h, w)
         I, muI, varI = self.ref_stats(r)
@@ -236,7 +251,7 @@ class PlaneSweep:
             inv = (inv - refine_steps * step + frac_r * rstep).clamp_min(inv_lo * 0.5)
             at_edge |= (idx_r == 0) | (idx_r == num_refine - 1)
         _, _, varI = self.fine.ref_stats(r)
-        ok = (best >= min_ncc) & ~at_edge & self.fine.mask[r] & (varI[0] >= min_texture**2)
+        ok = (best >= min_ncc) & ~at_edge & self.fine.tensors(r)[1] & (varI[0] >= min_texture**2)
         depth = torch.where(ok, 1.0 / inv, torch.zeros_like(inv))
         return DepthMap(depth=depth, ncc=torch.where(ok, best, torch.zeros_like(best)))
 
@@ -253,6 +268,8 @@ class FusedPoints:
     """(N,) number of depth maps that agree (own view included)."""
     max_angle_deg: np.ndarray
     """(N,) largest angle between the rays of agreeing views."""
+    accepted_per_view: list[int] | None = None
+    """Pixels of each depth map (in view order) that passed the consistency check."""
 
 
 def depth_normals(depth: torch.Tensor, Kinv: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
@@ -283,6 +300,8 @@ def fuse(
     max_reproj_px: float,
     max_rel_depth: float,
     device,
+    sink=None,
+    accepted_out=None,
 ) -> FusedPoints:
     """Points of each depth map that at least ``min_consistent`` neighbouring maps confirm.
 
@@ -290,11 +309,17 @@ def fuse(
     depth of n there back-projects to a point that projects back into r within ``max_reproj_px``
     of the pixel and with a depth within ``max_rel_depth`` x d. The fused point is the mean of
     the confirming back-projections and the pixel's own point.
+
+    ``depths`` is any sequence of (H, W) tensors (a :class:`~pipeline.dense.stream.DepthStore`
+    reads them from disk); with ``sink`` (a :class:`~pipeline.dense.stream.VoxelAccumulator`)
+    each view's points are merged into its voxel grid as they come instead of being collected.
+    ``accepted_out(r, depth)`` receives each view's depth map reduced to its accepted pixels.
     """
     views = model.views
     h, w = depths[0].shape
     pix = pixel_grid(h, w, device)
     out_xyz, out_rgb, out_n, out_cnt, out_ang = [], [], [], [], []
+    accepted = [0] * len(views)
     f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(device)  # noqa: E731
     K = [f32(v.K) for v in views]
     Kinv = [f32(np.linalg.inv(v.K)) for v in views]
@@ -304,6 +329,8 @@ def fuse(
         d_full = depths[r].reshape(-1)
         sel = torch.nonzero(d_full > 0).squeeze(1)
         if sel.numel() == 0:
+            if accepted_out is not None:
+                accepted_out(r, torch.zeros(h, w, device=device))
             continue
         p = pix[:, sel]
         d_r = d_full[sel]
@@ -333,22 +360,33 @@ def fuse(
             cosang = (ray_r * ray_n).sum(0) / ray_n.norm(dim=0).clamp_min(1e-12)
             min_cos = torch.where(good, torch.minimum(min_cos, cosang), min_cos)
         keep = cnt >= 1 + min_consistent
+        accepted[r] = int(keep.sum())
+        if accepted_out is not None:
+            acc_map = torch.zeros(h * w, device=device)
+            acc_map[sel[keep]] = d_r[keep]
+            accepted_out(r, acc_map.view(h, w))
         if not bool(keep.any()):
             continue
         nrm = depth_normals(depths[r], Kinv[r], pix).reshape(-1, 3)[sel][keep]
         rgb = torch.from_numpy(vr.color.reshape(-1, 3)).to(device)[sel][keep]
-        out_xyz.append((acc[:, keep] / cnt[keep]).T.cpu().numpy())
-        out_rgb.append(rgb.cpu().numpy())
-        out_n.append((nrm @ Tinv[r][:3, :3].T).cpu().numpy())
-        out_cnt.append(cnt[keep].cpu().numpy().astype(np.int32))
-        out_ang.append(np.degrees(np.arccos(np.clip(min_cos[keep].cpu().numpy(), -1, 1))))
+        part = ((acc[:, keep] / cnt[keep]).T.cpu().numpy(), rgb.cpu().numpy(), (nrm @ Tinv[r][:3, :3].T).cpu().numpy(),
+                cnt[keep].cpu().numpy().astype(np.int32), np.degrees(np.arccos(np.clip(min_cos[keep].cpu().numpy(), -1, 1))))
+        if sink is not None:
+            sink.add(*part)
+            continue
+        for lst, a in zip((out_xyz, out_rgb, out_n, out_cnt, out_ang), part, strict=True):
+            lst.append(a)
+    if sink is not None:
+        xyz, rgb, nrm, cnt, ang = sink.result()
+        return FusedPoints(xyz, rgb, nrm, cnt, ang, accepted)
     if not out_xyz:
         z = np.zeros((0, 3))
-        return FusedPoints(z, z.astype(np.uint8), z, np.zeros(0, np.int32), np.zeros(0))
+        return FusedPoints(z, z.astype(np.uint8), z, np.zeros(0, np.int32), np.zeros(0), accepted)
     return FusedPoints(
         xyz=np.concatenate(out_xyz).astype(np.float64),
         rgb=np.concatenate(out_rgb),
         normals=np.concatenate(out_n).astype(np.float64),
         num_views=np.concatenate(out_cnt),
         max_angle_deg=np.concatenate(out_ang),
+        accepted_per_view=accepted,
     )

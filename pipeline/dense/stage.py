@@ -65,17 +65,26 @@ def _torch_device(name: str):
     return torch.device(name)
 
 
-def torch_depth_and_fuse(cfg: DenseConfig, frames_dir: Path, sfm_dir: Path, timings: dict) -> tuple:
-    """Plane sweep per view, consistency filter and fusion; returns (FusedPoints, model, stats)."""
+def torch_depth_and_fuse(cfg: DenseConfig, model_dir: Path, timings: dict, *, out_dir: Path,
+                         frames_dir: Path | None = None, images_dir: Path | None = None,
+                         masks_dir: Path | None = None) -> tuple:
+    """Plane sweep per view, consistency filter and fusion; returns (FusedPoints, model, stats).
+
+    Images come from ``images_dir`` (default ``frames_dir/images``), masks likewise. Each depth
+    map goes to ``out_dir/depth_maps/<view>.bin`` as soon as it is made and the fusion reads
+    them back and merges its points into the cloud's voxel grid view by view, so the memory held
+    does not grow with the number of views (see :mod:`pipeline.dense.stream`).
+    """
     import torch
 
     from pipeline.dense.mvs import PlaneSweep, fuse
+    from pipeline.dense.stream import DepthStore, VoxelAccumulator
     from pipeline.dense.views import depth_range, load_model, select_sources
 
     torch.set_num_threads(max(1, cfg.num_threads))
     device = _torch_device(cfg.device)
     t0 = time.perf_counter()
-    model = load_model(sfm_dir / "model", frames_dir, cfg.max_image_size_px)
+    model = load_model(model_dir, frames_dir, cfg.max_image_size_px, images_dir=images_dir, masks_dir=masks_dir)
     sources = select_sources(model, cfg.num_sources, cfg.min_tri_angle_deg, cfg.num_wide_sources)
     if cfg.num_consistency_views == cfg.num_sources:
         neighbours = sources
@@ -83,7 +92,8 @@ def torch_depth_and_fuse(cfg: DenseConfig, frames_dir: Path, sfm_dir: Path, timi
         neighbours = select_sources(model, cfg.num_consistency_views, cfg.min_tri_angle_deg * 0.5, cfg.num_wide_sources)
     timings["load_s"] = time.perf_counter() - t0
     sweep = PlaneSweep(model, device, window=cfg.ncc_window_px, num_best=cfg.num_best_sources, coarse_scale=cfg.coarse_scale)
-    depths = []
+    depths = DepthStore(Path(out_dir) / "depth_maps", [v.name for v in model.views], (sweep.h, sweep.w), device)
+    depth_sample = []  # every 8th valid depth of each view: the median depth without holding the maps
     per_view = []
     t0 = time.perf_counter()
     with torch.inference_mode():
@@ -91,8 +101,8 @@ def torch_depth_and_fuse(cfg: DenseConfig, frames_dir: Path, sfm_dir: Path, timi
             rng = depth_range(model, r, cfg.depth_margin)
             if rng is None or not sources[r]:
                 log.warning("dense: view %s has too few sparse points for a depth range; skipped", model.views[r].name)
-                depths.append(torch.zeros(sweep.h, sweep.w, device=device))
-                per_view.append({"name": model.views[r].name, "valid": 0})
+                depths.put(r, torch.zeros(sweep.h, sweep.w, device=device))
+                per_view.append({"name": model.views[r].name, "valid": 0, "valid_fov": int(model.views[r].mask.sum())})
                 continue
             dm = sweep.depth(
                 r,
@@ -105,16 +115,28 @@ def torch_depth_and_fuse(cfg: DenseConfig, frames_dir: Path, sfm_dir: Path, timi
                 cfg.min_ncc,
                 cfg.min_texture,
             )
-            depths.append(dm.depth)
+            depths.put(r, dm.depth)
+            depth_sample.append(dm.depth[dm.depth > 0][::8].cpu().numpy())
             per_view.append(
                 {
                     "name": model.views[r].name,
                     "sources": [model.views[s].name for s in sources[r]],
                     "depth_range": [float(rng[0]), float(rng[1])],
                     "valid": int((dm.depth > 0).sum()),
+                    "valid_fov": int(model.views[r].mask.sum()),
                 }
             )
         timings["depth_s"] = time.perf_counter() - t0
+        valid_px = sum(v["valid"] for v in per_view)
+        if valid_px == 0:
+            raise StageFailed(
+                "dense",
+                f"every depth map is empty ({len(model.views)} views): no pixel reached NCC {cfg.min_ncc}; "
+                "the frames may be textureless or the SfM poses wrong (check sfm.json)",
+            )
+        stats = {"views": per_view, "num_depth_pixels": valid_px,
+                 "median_depth": float(np.median(np.concatenate(depth_sample))),
+                 "fx_work": float(model.views[0].K[0, 0])}
         t0 = time.perf_counter()
         fused = fuse(
             model,
@@ -124,20 +146,32 @@ def torch_depth_and_fuse(cfg: DenseConfig, frames_dir: Path, sfm_dir: Path, timi
             cfg.max_reproj_error_px,
             cfg.max_rel_depth_diff,
             device,
+            sink=(sink := VoxelAccumulator(cloud_voxel(cfg, stats))),
+            accepted_out=depths.put_accepted,
         )
         timings["fusion_s"] = time.perf_counter() - t0
-    valid_px = sum(v["valid"] for v in per_view)
-    if valid_px == 0:
-        raise StageFailed(
-            "dense",
-            f"every depth map is empty ({len(model.views)} views): no pixel reached NCC {cfg.min_ncc}; "
-            "the frames may be textureless or the SfM poses wrong (check sfm.json)",
-        )
-    stats = {"views": per_view, "num_depth_pixels": valid_px}
-    median_depth = float(np.median(np.concatenate([d[d > 0].cpu().numpy() for d in depths if (d > 0).any()])))
-    stats["median_depth"] = median_depth
-    stats["fx_work"] = float(model.views[0].K[0, 0])
+        stats["num_fused_raw"] = sink.num_added
+    add_acceptance(per_view, fused)
     return fused, model, stats
+
+
+def add_acceptance(per_view: list[dict], fused) -> None:
+    """Per view: pixels that passed the consistency check and their share of the field of view."""
+    if fused.accepted_per_view is None:
+        return
+    for v, k in zip(per_view, fused.accepted_per_view, strict=True):
+        v["accepted"] = int(k)
+        if v.get("valid_fov"):
+            v["accepted_fraction"] = k / v["valid_fov"]
+
+
+def acceptance_summary(per_view: list[dict]) -> dict:
+    """Median / min over views of the field-of-view share with accepted depth (empty when unknown)."""
+    f = [v["accepted_fraction"] for v in per_view if "accepted_fraction" in v]
+    if not f:
+        return {}
+    return {"accepted_fraction_median": float(np.median(f)), "accepted_fraction_min": float(np.min(f)),
+            "accepted_fraction_p10": float(np.percentile(f, 10))}
 
 
 def colmap_depth_and_fuse(cfg: DenseConfig, frames_dir: Path, sfm_dir: Path, out_dir: Path, timings: dict):
@@ -229,27 +263,36 @@ def local_outliers_keep(xyz: np.ndarray, k: int, ratio: float, workers: int = 1)
     return mean_d <= ratio * local
 
 
-def clean_cloud(fused, model, cfg: DenseConfig, stats: dict):
-    """Open3D cloud: voxel grid (SfM units), statistical outliers removed, normals to cameras."""
-    from pipeline._o3d import o3d
-
-    pcd = o3d.geometry.PointCloud()
-    pcd.points = o3d.utility.Vector3dVector(fused.xyz)
-    pcd.colors = o3d.utility.Vector3dVector(fused.rgb.astype(np.float64) / 255.0)
-    has_normals = np.abs(fused.normals).sum() > 0
-    if has_normals:
-        pcd.normals = o3d.utility.Vector3dVector(fused.normals)
-    voxel = cfg.voxel_size
-    if voxel <= 0:
-        voxel = stats["median_depth"] / stats["fx_work"]
+def cloud_voxel(cfg: DenseConfig, stats: dict) -> float:
+    """Voxel of the fused cloud, SfM units: ``dense.voxel_size`` or one working pixel at the median depth."""
+    voxel = cfg.voxel_size if cfg.voxel_size > 0 else stats["median_depth"] / stats["fx_work"]
     stats["voxel_size"] = float(voxel)
-    pcd = pcd.voxel_down_sample(voxel)
-    if cfg.outlier_neighbors > 0 and len(pcd.points) > cfg.outlier_neighbors * 2:
-        n0 = len(pcd.points)
-        keep = local_outliers_keep(np.asarray(pcd.points), cfg.outlier_neighbors, cfg.outlier_std_ratio, cfg.num_threads)
-        pcd = pcd.select_by_index(np.nonzero(keep)[0])
-        stats["outliers_removed"] = int(n0 - len(pcd.points))
-    if not pcd.has_normals() or len(pcd.normals) != len(pcd.points):
+    return float(voxel)
+
+
+def clean_cloud(fused, centers: np.ndarray, cfg: DenseConfig, stats: dict):
+    """(Open3D cloud, per-point scalars): voxel grid (SfM units), statistical outliers removed,
+    normals to cameras. Scalars: ``num_views`` (most depth maps agreeing on a point of the voxel,
+    own view included) and ``tri_angle_deg`` (widest angle between agreeing rays; NaN where the
+    input did not say)."""
+    from pipeline._o3d import o3d
+    from pipeline.dense.stream import VoxelAccumulator
+
+    acc = VoxelAccumulator(cloud_voxel(cfg, stats))
+    acc.add(fused.xyz, fused.rgb, fused.normals, fused.num_views, fused.max_angle_deg)
+    xyz, rgb, normals, num_views, angle = acc.result()  # idempotent on a cloud streamed into the same grid
+    has_normals = np.abs(normals).sum() > 0
+    idx = np.arange(len(xyz))
+    if cfg.outlier_neighbors > 0 and len(xyz) > cfg.outlier_neighbors * 2:
+        keep = local_outliers_keep(xyz, cfg.outlier_neighbors, cfg.outlier_std_ratio, cfg.num_threads)
+        idx = idx[keep]
+        stats["outliers_removed"] = int(len(xyz) - len(idx))
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(xyz[idx])
+    pcd.colors = o3d.utility.Vector3dVector(rgb[idx].astype(np.float64) / 255.0)
+    if has_normals:
+        pcd.normals = o3d.utility.Vector3dVector(normals[idx])
+    else:
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
     nrm = np.asarray(pcd.normals)
     good = np.linalg.norm(nrm, axis=1) > 0.5
@@ -257,10 +300,10 @@ def clean_cloud(fused, model, cfg: DenseConfig, stats: dict):
         # points whose every depth-map normal was undefined (depth edges): drop them
         stats["dropped_without_normal"] = int((~good).sum())
         pcd = pcd.select_by_index(np.nonzero(good)[0])
+        idx = idx[good]
         nrm = np.asarray(pcd.normals)
     nrm = nrm / np.linalg.norm(nrm, axis=1, keepdims=True).clip(1e-12)
     # orient towards the nearest camera centre
-    centers = np.array([v.center for v in model.views])
     pts = np.asarray(pcd.points)
     from scipy.spatial import cKDTree
 
@@ -268,7 +311,7 @@ def clean_cloud(fused, model, cfg: DenseConfig, stats: dict):
     flip = np.sum(nrm * (centers[ci] - pts), 1) < 0
     nrm[flip] *= -1
     pcd.normals = o3d.utility.Vector3dVector(nrm)
-    return pcd
+    return pcd, {"num_views": num_views[idx].astype(np.float64), "tri_angle_deg": angle[idx]}
 
 
 def poisson_surface(pcd, depth: int, trim_quantile: float):
@@ -295,24 +338,28 @@ def poisson_surface(pcd, depth: int, trim_quantile: float):
     return mesh
 
 
-def run(cfg: DenseConfig, *, frames_dir: Path, sfm_dir: Path, out_dir: Path) -> DenseResult:
+def run(cfg: DenseConfig, *, frames_dir: Path | None, sfm_dir: Path, out_dir: Path,
+        colmap: Path | None = None) -> DenseResult:
     """Dense cloud and surface of the SfM model in ``sfm_dir``.
 
     Args:
         cfg: stage configuration (``preset`` applied first).
-        frames_dir: frames stage folder (``images/``, ``masks/``).
+        frames_dir: frames stage folder (``images/``, ``masks/``); unused with ``colmap``.
         sfm_dir: sfm stage folder (``model/``).
         out_dir: receives ``cloud.ply`` (SfM units, colours, normals), ``surface.ply``, ``dense.json``.
+        colmap: an existing COLMAP workspace (see :mod:`pipeline.dense.workspace`): its
+            ``fused.ply``, else its depth maps, else its images are used.
 
     Raises:
         StageFailed: empty depth maps or an empty fused cloud.
+        InputError: a missing model, or a COLMAP workspace the stage cannot use (named).
     """
     import pycolmap
 
     from pipeline._o3d import o3d
 
     cfg = resolve(cfg)
-    frames_dir, sfm_dir, out_dir = Path(frames_dir), Path(sfm_dir), Path(out_dir)
+    sfm_dir, out_dir = Path(sfm_dir), Path(out_dir)
     if not (sfm_dir / "model").is_dir():
         raise InputError(f"{sfm_dir / 'model'} not found; run the sfm stage first")
     backend = cfg.backend
@@ -321,13 +368,24 @@ def run(cfg: DenseConfig, *, frames_dir: Path, sfm_dir: Path, out_dir: Path) -> 
     timings: dict[str, float] = {}
     t_all = time.perf_counter()
     out_dir.mkdir(parents=True, exist_ok=True)
-    log.info("dense: %s backend", backend)
-    if backend == "colmap":
-        fused, model, stats = colmap_depth_and_fuse(cfg, frames_dir, sfm_dir, out_dir, timings)
+    if colmap is not None:
+        import torch
+
+        from pipeline.dense.ingest import workspace_depth_and_fuse
+        from pipeline.dense.workspace import find_workspace
+
+        torch.set_num_threads(max(1, cfg.num_threads))
+        fused, model, stats, backend = workspace_depth_and_fuse(cfg, find_workspace(colmap), out_dir, timings,
+                                                                _torch_device(cfg.device))
+    elif backend == "colmap":
+        log.info("dense: %s backend", backend)
+        fused, model, stats = colmap_depth_and_fuse(cfg, Path(frames_dir), sfm_dir, out_dir, timings)
     else:
-        fused, model, stats = torch_depth_and_fuse(cfg, frames_dir, sfm_dir, timings)
-    n_raw = len(fused.xyz)
-    if n_raw == 0:
+        log.info("dense: %s backend", backend)
+        fused, model, stats = torch_depth_and_fuse(cfg, sfm_dir / "model", timings, out_dir=out_dir,
+                                                   frames_dir=Path(frames_dir))
+    n_raw = int(stats.get("num_fused_raw", len(fused.xyz)))  # consistent pixels, before the voxel grid
+    if len(fused.xyz) == 0:
         raise StageFailed(
             "dense",
             f"no depth survived the consistency check ({stats['num_depth_pixels']} depth pixels, "
@@ -335,14 +393,17 @@ def run(cfg: DenseConfig, *, frames_dir: Path, sfm_dir: Path, out_dir: Path) -> 
             "dense.min_ncc, or check the SfM poses",
         )
     t0 = time.perf_counter()
-    pcd = clean_cloud(fused, model, cfg, stats)
+    pcd, scalars = clean_cloud(fused, np.array([v.center for v in model.views]), cfg, stats)
     timings["cleanup_s"] = time.perf_counter() - t0
     n = len(pcd.points)
     if n == 0:
         raise StageFailed("dense", f"clean-up removed all {n_raw} fused points; raise dense.outlier_std_ratio")
-    with atomic_path(out_dir / "cloud.ply") as tmp:
-        if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
-            raise StageFailed("dense", f"could not write {out_dir / 'cloud.ply'}")
+    from pipeline.report.ply import write_ply
+
+    write_ply(out_dir / "cloud.ply", np.asarray(pcd.points), normals=np.asarray(pcd.normals),
+              colors=np.clip(np.round(np.asarray(pcd.colors) * 255), 0, 255).astype(np.uint8), scalars=scalars,
+              comments=["units sfm (arbitrary scale)", "num_views depth maps agreeing on the point (own included)",
+                        "tri_angle_deg widest angle between agreeing rays (deg)"])
     surface_path = None
     n_vert = 0
     if cfg.poisson_depth > 0 and n >= 100:
@@ -363,9 +424,11 @@ def run(cfg: DenseConfig, *, frames_dir: Path, sfm_dir: Path, out_dir: Path) -> 
         "num_fused_points": n_raw,
         "num_points": n,
         "num_surface_vertices": n_vert,
+        **acceptance_summary(stats.get("views", [])),
         "voxel_size": stats.get("voxel_size"),
         "units": "sfm (arbitrary scale)",
         "timings_s": timings,
+        **({"input": stats["input"]} if "input" in stats else {}),
         "config": dataclasses.asdict(cfg),
         "views": stats.get("views", []),
     }

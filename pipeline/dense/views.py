@@ -7,8 +7,10 @@ the dense stage keeps that convention throughout, so ``grid_sample(align_corners
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -16,23 +18,52 @@ import numpy as np
 from pipeline.errors import InputError
 
 
-@dataclass
-class View:
-    """One registered keyframe at working resolution."""
+VIEW_CACHE = 24
+"""Views whose images are held in memory at once (least recently used dropped): the dense stage
+streams images, sweep tensors and depth maps through this many slots, so its peak memory does not
+grow with the number of keyframes. Sources and consistency neighbours of sequential keyframes are
+near each other, so a reference and all its neighbours fit."""
 
-    name: str
-    K: np.ndarray
-    """3x3 intrinsics at working resolution (COLMAP convention)."""
-    cam_from_world: np.ndarray
-    """4x4 rigid transform, SfM units."""
-    gray: np.ndarray
-    """(H, W) float32 grey levels 0..255."""
-    color: np.ndarray
-    """(H, W, 3) uint8 RGB."""
-    mask: np.ndarray
-    """(H, W) bool valid pixels."""
-    point_ids: np.ndarray
-    """ids of the sparse points this view observes."""
+
+class View:
+    """One registered keyframe at working resolution.
+
+    Images are given directly (``gray``, ``color``, ``mask``) or read on first use by ``loader``
+    (name -> (gray, color, mask)), which caches only the most recently used views.
+    """
+
+    def __init__(self, name: str, K: np.ndarray, cam_from_world: np.ndarray, gray: np.ndarray | None = None,
+                 color: np.ndarray | None = None, mask: np.ndarray | None = None,
+                 point_ids: np.ndarray | None = None, *, shape: tuple[int, int] | None = None,
+                 loader: Callable[[str], tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None):
+        self.name = name
+        self.K = K
+        """3x3 intrinsics at working resolution (COLMAP convention)."""
+        self.cam_from_world = cam_from_world
+        """4x4 rigid transform, SfM units."""
+        self.point_ids = np.zeros(0, np.int64) if point_ids is None else point_ids
+        """ids of the sparse points this view observes."""
+        if gray is None and loader is None:
+            raise ValueError("View needs its images or a loader")
+        self._images = None if gray is None else (gray, color, mask)
+        self._loader = loader
+        self._shape = tuple(gray.shape) if gray is not None else shape
+
+    def images(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(gray (H, W) float32 0..255, color (H, W, 3) uint8 RGB, mask (H, W) bool)."""
+        return self._images if self._images is not None else self._loader(self.name)
+
+    @property
+    def gray(self) -> np.ndarray:
+        return self.images()[0]
+
+    @property
+    def color(self) -> np.ndarray:
+        return self.images()[1]
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self.images()[2]
 
     @property
     def center(self) -> np.ndarray:
@@ -41,7 +72,7 @@ class View:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.gray.shape
+        return self._shape
 
 
 @dataclass
@@ -55,11 +86,18 @@ class SparseModel:
     """(width, height) of the model's camera."""
 
 
-def load_model(model_dir: Path, frames_dir: Path, max_size_px: int) -> SparseModel:
-    """Read the COLMAP model and the keyframes/masks, resized to ``max_size_px`` (longer side)."""
+def load_model(model_dir: Path, frames_dir: Path | None, max_size_px: int, *, images_dir: Path | None = None,
+               masks_dir: Path | None = None) -> SparseModel:
+    """Read the COLMAP model and the keyframes/masks, resized to ``max_size_px`` (longer side).
+
+    Images are read from ``images_dir`` (default ``frames_dir/images``) by the model's image
+    names, masks from ``masks_dir`` (default ``frames_dir/masks``; all valid where absent).
+    """
     import pycolmap
 
-    model_dir, frames_dir = Path(model_dir), Path(frames_dir)
+    model_dir = Path(model_dir)
+    images_dir = Path(images_dir) if images_dir is not None else Path(frames_dir) / "images"
+    masks_dir = Path(masks_dir) if masks_dir is not None else (Path(frames_dir) / "masks" if frames_dir else None)
     if not (model_dir / "images.bin").is_file():
         raise InputError(f"{model_dir} holds no COLMAP model (images.bin); run the sfm stage first")
     rec = pycolmap.Reconstruction(str(model_dir))
@@ -68,6 +106,12 @@ def load_model(model_dir: Path, frames_dir: Path, max_size_px: int) -> SparseMod
     point_index = {pid: k for k, pid in enumerate(ids)}
     views = []
     size = None
+    sources: dict[str, tuple] = {}
+
+    @functools.lru_cache(maxsize=VIEW_CACHE)
+    def load(name: str):
+        return _read_view_images(*sources[name])
+
     for image_id in sorted(rec.reg_image_ids(), key=lambda i: rec.image(i).name):
         img = rec.image(image_id)
         cam = rec.cameras[img.camera_id]
@@ -82,36 +126,33 @@ def load_model(model_dir: Path, frames_dir: Path, max_size_px: int) -> SparseMod
         K[1] *= sy
         T = np.eye(4)
         T[:3, :4] = np.asarray(img.cam_from_world().matrix())
-        path = frames_dir / "images" / img.name
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise InputError(f"cannot read keyframe {path}; rerun the frames stage")
-        if (bgr.shape[1], bgr.shape[0]) != (cam.width, cam.height):
-            raise InputError(f"{path} is {bgr.shape[1]}x{bgr.shape[0]}, the SfM camera {cam.width}x{cam.height}")
-        mpath = frames_dir / "masks" / img.name
-        if mpath.is_file():
-            m = cv2.imread(str(mpath), cv2.IMREAD_GRAYSCALE) > 127
-        else:
-            m = np.ones(bgr.shape[:2], bool)
-        if (w, h) != (cam.width, cam.height):
-            bgr = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA)
-            m = cv2.resize(m.astype(np.uint8) * 255, (w, h), interpolation=cv2.INTER_AREA) >= 250
-        gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
+        path = images_dir / img.name
+        if not path.is_file():
+            raise InputError(f"cannot read image {path} of the model {model_dir}; rerun the frames stage (or put "
+                             "the workspace's images there)")
+        mpath = masks_dir / img.name if masks_dir is not None else None
+        sources[Path(img.name).stem] = (path, mpath if mpath is not None and mpath.is_file() else None,
+                                        (cam.width, cam.height), (w, h))
         pids = np.array([p.point3D_id for p in img.points2D if p.has_point3D()], np.int64)
-        views.append(
-            View(
-                name=Path(img.name).stem,
-                K=K,
-                cam_from_world=T,
-                gray=gray,
-                color=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
-                mask=m,
-                point_ids=pids,
-            )
-        )
+        views.append(View(name=Path(img.name).stem, K=K, cam_from_world=T, point_ids=pids, shape=(h, w), loader=load))
     if len(views) < 2:
         raise InputError(f"{model_dir}: {len(views)} registered view(s); dense stereo needs at least 2")
     return SparseModel(views=views, points=points, point_index=point_index, colmap_size=size)
+
+
+def _read_view_images(path: Path, mask_path: Path | None, colmap_size: tuple[int, int], size: tuple[int, int]):
+    """(gray float32, RGB uint8, mask bool) of one keyframe at working size ``size`` (w, h)."""
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise InputError(f"cannot read keyframe {path}; rerun the frames stage")
+    if (bgr.shape[1], bgr.shape[0]) != colmap_size:
+        raise InputError(f"{path} is {bgr.shape[1]}x{bgr.shape[0]}, the SfM camera {colmap_size[0]}x{colmap_size[1]}")
+    m = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE) > 127 if mask_path is not None else np.ones(bgr.shape[:2], bool)
+    if size != colmap_size:
+        bgr = cv2.resize(bgr, size, interpolation=cv2.INTER_AREA)
+        m = cv2.resize(m.astype(np.uint8) * 255, size, interpolation=cv2.INTER_AREA) >= 250
+    gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    return gray, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), m
 
 
 def select_sources(model: SparseModel, num_sources: int, min_angle_deg: float, num_wide: int = 0) -> list[list[int]]:

@@ -190,6 +190,7 @@ def run(
     surface: Path | None = None,
     cameras: Path | None = None,
     extra_metrics: dict | None = None,
+    run_dirs=None,
 ) -> ReportResult:
     """Write error maps, statistics, plots and ``report.html`` into ``out_dir``.
 
@@ -204,6 +205,9 @@ def run(
         cameras: ``cameras.json`` (SfM units), optional.
         extra_metrics: shown in the report and merged into ``metrics.json`` (top level; a key that
             clashes with a report key is stored as ``extra_<key>``).
+        run_dirs: :class:`pipeline.report.reconstruction.RunDirs` (frames, sfm, dense folders):
+            without a CT mesh the report then shows each SfM fragment (camera path, reprojection
+            error, track lengths, frames beside their depth maps, accepted depth per frame).
 
     Returns:
         :class:`ReportResult`.
@@ -224,7 +228,8 @@ def run(
     centres, names = load_cameras(require_file(cameras, "cameras")) if cameras is not None else (np.zeros((0, 3)), [])
     reg = load_registration(require_file(registration, "registration")) if registration is not None else None
     if ct_mesh is None:
-        res = _run_reconstruction_only(cfg, out_dir, cloud_data, surf_data, centres, names, reg, extra_metrics)
+        res = _run_reconstruction_only(cfg, out_dir, cloud_data, surf_data, centres, names, reg, extra_metrics,
+                                       run_dirs)
     else:
         ct = read_ply(require_file(ct_mesh, "CT mesh"))
         if ct.faces is None or len(ct.faces) == 0:
@@ -475,7 +480,7 @@ def _cloud_colour_quantity(cloud_data: PlyData, pts: np.ndarray, centres: np.nda
     return np.linalg.norm(pts - pts.mean(axis=0), axis=1), "distance_to_centroid"
 
 
-def _run_reconstruction_only(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, extra):
+def _run_reconstruction_only(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, extra, run_dirs=None):
     from pipeline.report import html as H
     from pipeline.report import render as R
 
@@ -538,6 +543,12 @@ def _run_reconstruction_only(cfg, out_dir, cloud_data: PlyData, surf_data, centr
             pngs.append((R.render_scene(out_dir / f"surface_view{i}.png", view=view, mesh=(sv, sf, srgb),
                                         path_points=path_pts, title=f"surface, view {i}", size_px=cfg.png_size_px),
                          f"surface, view {i}"))
+    if run_dirs is not None:
+        from pipeline.report.reconstruction import reconstruction_panels
+
+        frag_pngs, frag_metrics = reconstruction_panels(out_dir, run_dirs, cloud_data.scalars)
+        pngs += frag_pngs
+        metrics["reconstruction"].update(frag_metrics)
     subh = _subsample(len(pts), cfg.html_max_points, 0)
     surf_fig = None
     if surf_data is not None:

@@ -12,6 +12,13 @@ from pipeline.dense import run as dense
 from pipeline.errors import StageFailed
 
 
+def expected_backend() -> str:
+    """The backend 'auto' picks with the installed pycolmap: COLMAP PatchMatch where it has CUDA."""
+    import pycolmap
+
+    return "colmap" if pycolmap.has_cuda else "torch"
+
+
 @pytest.fixture(scope="module")
 def dense_run(small_phantom_run):
     root = small_phantom_run
@@ -65,7 +72,7 @@ def test_surface_and_summary(dense_run):
     mesh = o3d.io.read_triangle_mesh(str(res.surface_path))
     assert len(mesh.vertices) > 1000 and len(mesh.triangles) > 1000
     info = json.loads(res.summary_path.read_text(encoding="utf-8"))
-    assert info["backend"] == "torch"
+    assert info["backend"] == expected_backend()
     assert info["num_points"] == res.num_points <= info["num_fused_points"]
     assert info["num_views"] == 20 and info["units"].startswith("sfm")
 
