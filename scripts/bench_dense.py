@@ -52,6 +52,139 @@ def versions() -> dict:
     }
 
 
+def _median_time(fn, repeat: int) -> float:
+    fn()  # warm-up
+    ts = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def bench_peers(repeat: int = 5) -> list[dict]:
+    """The dense stage's own building blocks against the libraries that could replace them.
+
+    - box filter of the NCC volumes: OpenCV's running sum per slice (ours) vs ``kornia.filters.box_blur``
+      vs torch ``avg_pool2d``, on a coarse (64, 128, 160) and a fine (8, 256, 320) volume;
+    - plane-induced warps of one source for D planes: one ``grid_sample`` over a (D*H, W) grid
+      (ours) vs ``kornia.geometry.transform.warp_perspective`` with D homographies;
+    - screened Poisson of the phantom cloud: Open3D one thread (ours) vs pymeshlab one and two
+      threads (time, determinism over 3 runs, vertex distance to the true surface).
+    """
+    import numpy as np
+    import torch
+    import torch.nn.functional as F
+
+    from pipeline.dense.mvs import box
+
+    out = []
+    torch.set_num_threads(2)
+    try:
+        import kornia
+    except ImportError:  # not a dependency of the product (these figures are why)
+        return [{"bench": "dense_peer", "skipped": "kornia not installed"}]
+
+    for shape in ((64, 128, 160), (8, 256, 320)):
+        x = torch.rand(shape)
+        ours = box(x, 5)
+        kb = kornia.filters.box_blur(x[:, None], (5, 5), border_type="reflect")[:, 0]
+        t_ours = _median_time(lambda: box(x, 5), repeat)
+        t_k = _median_time(lambda: kornia.filters.box_blur(x[:, None], (5, 5), border_type="reflect"), repeat)
+        xp = F.pad(x[:, None], (2, 2, 2, 2), mode="reflect")
+        t_pool = _median_time(lambda: F.avg_pool2d(xp, 5, stride=1), repeat)
+        out.append({"bench": "dense_peer", "op": "box_filter_5x5", "shape": list(shape), "ours_cv2_s": t_ours,
+                    "kornia_box_blur_s": t_k, "torch_avg_pool2d_s": t_pool, "kornia_over_ours": t_k / t_ours,
+                    "max_abs_diff_vs_kornia": float((ours - kb).abs().max())})
+    D, h, w = 64, 128, 160
+    src = torch.rand(1, 1, h, w)
+    # a plane-induced homography family q = A p + invd b (fronto-parallel planes of the reference)
+    K = torch.tensor([[100.0, 0, w / 2], [0, 100.0, h / 2], [0, 0, 1]])
+    a_ang = 0.05
+    R = torch.tensor([[np.cos(a_ang), 0, np.sin(a_ang)], [0, 1, 0], [-np.sin(a_ang), 0, np.cos(a_ang)]], dtype=torch.float32)
+    A = K @ R @ torch.linalg.inv(K)
+    b = K @ torch.tensor([0.3, 0.05, 0.02])
+    invd = torch.linspace(0.05, 1.0, D)
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float32) + 0.5, torch.arange(w, dtype=torch.float32) + 0.5, indexing="ij")
+    pix = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(h * w)])
+    S2G = torch.tensor([[2.0 / w, 0, -1], [0, 2.0 / h, -1], [0, 0, 1]])
+    An, bn = S2G @ A, S2G @ b
+
+    def ours_warp():  # the form of SweepLevel.ncc_volume: one matmul, then per plane an axpy and a divide
+        a = An @ pix
+        inv = invd.view(D, 1, 1)
+        z = (a[2][None, :, None] + inv * bn[2]).clamp_(min=1e-6)
+        g = (a[:2].T.contiguous()[None] + inv * bn[:2]).div_(z)
+        return F.grid_sample(src, g.view(1, D * h, w, 2), mode="bilinear", padding_mode="zeros", align_corners=False)
+
+    e3 = torch.tensor([0.0, 0.0, 1.0])
+    H_src_from_ref = A[None] + invd.view(D, 1, 1) * b.view(1, 3, 1) * e3.view(1, 1, 3)
+    H_ref_from_src = torch.linalg.inv(H_src_from_ref)  # kornia maps source -> destination
+
+    def kornia_warp():
+        return kornia.geometry.transform.warp_perspective(src.expand(D, 1, h, w), H_ref_from_src, (h, w),
+                                                          align_corners=False)
+
+    out.append({"bench": "dense_peer", "op": "plane_warps", "planes": D, "size": [h, w],
+                "ours_grid_sample_s": _median_time(ours_warp, repeat), "kornia_warp_perspective_s": _median_time(kornia_warp, repeat)})
+    out[-1]["kornia_over_ours"] = out[-1]["kornia_warp_perspective_s"] / out[-1]["ours_grid_sample_s"]
+    return out
+
+
+def bench_poisson(phantom: Path, sfm_dir: Path, dense_dir: Path, repeat: int = 3) -> list[dict]:
+    """Open3D (one thread, ours) vs pymeshlab screened Poisson on ``dense_dir/cloud.ply``."""
+    import hashlib
+
+    import numpy as np
+
+    from pipeline._o3d import o3d
+    from pipeline.dense.evaluate import centre_alignment
+    from pipeline.dense.stage import poisson_surface
+    from pipeline.geometry import apply
+    from pipeline.phantom import load_ground_truth
+
+    try:
+        import pymeshlab
+    except ImportError:
+        return [{"bench": "dense_poisson", "skipped": "pymeshlab not installed"}]
+
+    pcd = o3d.io.read_point_cloud(str(dense_dir / "cloud.ply"))
+
+    def meshlab(threads: int):
+        extent = float(np.max(pcd.get_axis_aligned_bounding_box().get_extent()))
+        thin = pcd.voxel_down_sample(extent / 2**8 / 3)  # the same thinning as ours
+        ms = pymeshlab.MeshSet()
+        ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(thin.points), v_normals_matrix=np.asarray(thin.normals)))
+        ms.generate_surface_reconstruction_screened_poisson(depth=8, scale=1.1, threads=threads, preclean=False)
+        m = ms.current_mesh()
+        q = m.vertex_scalar_array()  # MeshLab keeps the sample density as vertex quality
+        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(m.vertex_matrix()),
+                                         o3d.utility.Vector3iVector(m.face_matrix()))
+        mesh.remove_vertices_by_mask(q < np.quantile(q, 0.1))
+        mesh = mesh.crop(pcd.get_axis_aligned_bounding_box())
+        mesh.remove_unreferenced_vertices()
+        return mesh
+
+    gt = load_ground_truth(phantom)
+    T, _, _ = centre_alignment(sfm_dir, gt)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(gt.ct_mesh_path))))
+    out = []
+    for name, fn in (("open3d_1_thread", lambda: poisson_surface(pcd, 8, 0.1)), ("pymeshlab_1_thread", lambda: meshlab(1)),
+                     ("pymeshlab_2_threads", lambda: meshlab(2))):
+        ts, hs = [], []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            m = fn()
+            ts.append(time.perf_counter() - t0)
+            hs.append(hashlib.sha1(np.asarray(m.vertices).tobytes() + np.asarray(m.triangles).tobytes()).hexdigest())
+        d = scene.compute_distance(o3d.core.Tensor(apply(T, np.asarray(m.vertices)).astype(np.float32))).numpy()
+        out.append({"bench": "dense_poisson", "backend": name, "median_time_s": statistics.median(ts), "times_s": ts,
+                    "deterministic": len(set(hs)) == 1, "vertices": len(m.vertices), "points": len(pcd.points),
+                    "vertex_to_truth_median_mm": float(np.median(d)), "vertex_to_truth_p90_mm": float(np.percentile(d, 90))})
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--phantom", type=Path, default=None, help="existing phantom folder (default: generate one)")
@@ -59,6 +192,7 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", nargs="+", default=["quality", "fast"], choices=["quality", "fast"])
     ap.add_argument("--repeat", type=int, default=1, help="dense runs per preset (median time reported)")
     ap.add_argument("--frames", type=int, default=60, help="frames of a generated phantom")
+    ap.add_argument("--peers", action="store_true", help="also time kornia / pymeshlab against the stage's own code")
     args = ap.parse_args(argv)
 
     from pipeline.dense import DenseConfig
@@ -112,6 +246,9 @@ def main(argv=None) -> int:
             **info,
         }
         print(json.dumps(line), flush=True)
+        if args.peers and preset == args.preset[0]:
+            for peer in bench_peers() + bench_poisson(ph, work / "sfm", work / f"dense_{preset}"):
+                print(json.dumps({**peer, **info}), flush=True)
     return 0
 
 
