@@ -160,7 +160,8 @@ def _plots(out: Path, rows: list[dict], stages_all: list[str]) -> list[tuple[str
         ax.set_xticks(range(len(rows)), [r["case"] for r in rows], rotation=45, ha="right")
         ax.set_ylabel("seconds")
         ax.set_title("Time per stage")
-        ax.legend(fontsize=7, ncol=2)
+        if bottom.any():
+            ax.legend(fontsize=7, ncol=2)
         plots.append(("Time per stage", _png(fig)))
     return plots
 

@@ -71,7 +71,8 @@ def first_batch(cohort, tmp_path_factory):
 
 def test_all_reports_written_and_the_corrupt_case_fails_alone(first_batch):
     out, result, _, paths = first_batch
-    assert result.case_status == {"case_00": "ok", "case_01": "ok", "case_02": "ok", "broken": "failed"}
+    errors = {k: r.error for k, r in result.tasks.items() if r.error}
+    assert result.case_status == {"case_00": "ok", "case_01": "ok", "case_02": "ok", "broken": "failed"}, errors
     for case in ("case_00", "case_01", "case_02"):
         assert (out / case / "report" / "report.html").stat().st_size > 1000
     assert (out / "case_00" / "register" / "registration.json").exists()
