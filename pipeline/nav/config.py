@@ -32,6 +32,10 @@ class TrackerConfig:
     """Frame rate of the video for timestamp matching, frames/s (0 = read it from the video)."""
     time_offset_s: float = 0.0
     """Tracker-clock time of source frame 0, s: frame i is at ``time_offset_s + i / frame_rate_hz``."""
+    time_offset_search_s: float = 0.0
+    """Estimate the clocks' offset within +- this of ``time_offset_s`` (s; 0 = take it as exact):
+    the offset whose similarity fit agrees best with the images (lowest median residual) is used and
+    reported. Needs motion that varies (turns, roll); on a straight, steady push it is not observable."""
     max_gap_s: float = 0.25
     """A frame whose two bracketing tracker samples are further apart than this is not matched
     (a dropout of the tracker), s."""

@@ -127,6 +127,48 @@ def check_files(cfg: TrackerConfig, poses: Path, hand_eye: Path | None = None, c
                          "of video frame 0")
 
 
+def _fit_cost(cfg: TrackerConfig, trk, src, fps, offset, T_sensor_from_camera, T_world_from_cam) -> tuple[float, int]:
+    """Median normalised residual (position and angle) of the fit at one clock offset, and frames used."""
+    m = match_frames(trk, src, mode="timestamp", frame_rate_hz=fps, time_offset_s=offset, max_gap_s=cfg.max_gap_s)
+    if len(m.indices) < max(3, cfg.min_matched_fraction * len(src)):
+        return float("inf"), len(m.indices)
+    T = m.T_tracker_from_sensor @ T_sensor_from_camera
+    w = T_world_from_cam[m.indices]
+    try:
+        fit = fit_tracker_similarity(w[:, :3, 3], w[:, :3, :3], T[:, :3, 3], T[:, :3, :3], accuracy_mm=cfg.accuracy_mm,
+                                     accuracy_deg=cfg.accuracy_deg, outlier_k=cfg.outlier_k, max_rounds=2)
+    except ValueError:
+        return float("inf"), len(m.indices)
+    e = (fit.position_residual_mm / cfg.accuracy_mm) ** 2 + (fit.rotation_residual_deg / cfg.accuracy_deg) ** 2
+    return float(np.median(e)), len(m.indices)
+
+
+def estimate_time_offset(cfg: TrackerConfig, trk, src, fps, T_sensor_from_camera, T_world_from_cam) -> tuple[float, dict]:
+    """The clock offset within ``time_offset_s +- time_offset_search_s`` that fits the images best.
+
+    A coarse grid (10 ms, or 1/40 of the range when coarser) then a 1 ms grid around its best;
+    returns the offset and a record (best cost, the cost at the stated offset, grid).
+    """
+    if not fps > 0:
+        raise InputError("estimating the tracker's clock offset needs the video's frame rate; set tracker.frame_rate_hz")
+    half = cfg.time_offset_search_s
+    step = max(0.01, half / 40)
+    grid = cfg.time_offset_s + np.arange(-half, half + 0.5 * step, step)
+    costs = [_fit_cost(cfg, trk, src, fps, o, T_sensor_from_camera, T_world_from_cam)[0] for o in grid]
+    best = float(grid[int(np.argmin(costs))])
+    fine = best + np.arange(-step, step + 0.0005, 0.001)
+    fine_costs = [_fit_cost(cfg, trk, src, fps, o, T_sensor_from_camera, T_world_from_cam)[0] for o in fine]
+    k = int(np.argmin(fine_costs))
+    stated = _fit_cost(cfg, trk, src, fps, cfg.time_offset_s, T_sensor_from_camera, T_world_from_cam)[0]
+    if not np.isfinite(fine_costs[k]):
+        raise InputError(f"tracker file {trk.path}: no clock offset within +-{half:g} s of tracker.time_offset_s="
+                         f"{cfg.time_offset_s:g} matches enough keyframes; set tracker.time_offset_s")
+    log.info("tracker: clock offset %.3f s (stated %.3f s; median normalised residual %.3g, at the stated offset %.3g)",
+             fine[k], cfg.time_offset_s, fine_costs[k], stated)
+    return float(fine[k]), {"stated_s": cfg.time_offset_s, "estimated_s": float(fine[k]), "searched_s": half,
+                            "cost": float(fine_costs[k]), "cost_at_stated": stated}
+
+
 def prior_tolerance(cfg: TrackerConfig, fit_rms_mm: float, fit_rotation_deg: float, scale_std_rel: float) -> dict:
     """Tolerance of the prior: three times the stated accuracy of ``T_ct_from_tracker`` plus the fit's own error."""
     return {
@@ -162,8 +204,10 @@ def run(
     if len(names) < 3:
         raise InputError(f"{sfm_dir / 'cameras.json'} has {len(names)} registered keyframes; the tracker fit needs 3")
     fps = cfg.frame_rate_hz if cfg.frame_rate_hz > 0 else video_frame_rate(source)
-    m = match_frames(trk, src, mode=cfg.match, frame_rate_hz=fps, time_offset_s=cfg.time_offset_s,
-                     max_gap_s=cfg.max_gap_s)
+    offset, offset_search = cfg.time_offset_s, None
+    if cfg.time_offset_search_s > 0 and trk.key_kind == "time" and cfg.match != "index":
+        offset, offset_search = estimate_time_offset(cfg, trk, src, fps, T_sensor_from_camera, T_world_from_cam)
+    m = match_frames(trk, src, mode=cfg.match, frame_rate_hz=fps, time_offset_s=offset, max_gap_s=cfg.max_gap_s)
     frac = len(m.indices) / len(names)
     if frac < cfg.min_matched_fraction or len(m.indices) < 3:
         if trk.key_kind == "time":
@@ -203,7 +247,8 @@ def run(
         "input_units": units,
         "match": "index" if trk.key_kind == "frame" else "timestamp",
         "frame_rate_hz": fps if trk.key_kind == "time" else None,
-        "time_offset_s": cfg.time_offset_s if trk.key_kind == "time" else None,
+        "time_offset_s": offset if trk.key_kind == "time" else None,
+        "time_offset_search": offset_search,
         "samples": int(len(trk.keys)),
         "keyframes_registered": len(names),
         "keyframes_matched": int(len(m.indices)),

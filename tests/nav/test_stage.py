@@ -99,3 +99,15 @@ def test_phantom_writes_tracker_files(tmp_path):
     trk = read_tracker_csv(cfg.tracker.poses_file)
     assert trk.keys[0] == pytest.approx(truth["time_offset_s"]) and trk.keys[-1] == pytest.approx(1234.5 + 5 / 25.0)
     np.testing.assert_allclose(read_rigid(cfg.tracker.hand_eye_file, "hand-eye"), truth["T_sensor_from_camera"], atol=1e-9)
+
+
+def test_clock_offset_is_estimated_when_asked(tmp_path):
+    """The stated offset is 120 ms late; searching +-0.25 s finds the tracker's true clock."""
+    tp = make_tracked(tmp_path, seed=2)
+    off = _run(tp, _cfg(frame_rate_hz=25.0, time_offset_s=1234.5 + 0.12, min_matched_fraction=0.3), out="off", ct=False)
+    found = _run(tp, _cfg(frame_rate_hz=25.0, time_offset_s=1234.5 + 0.12, time_offset_search_s=0.25), out="found", ct=False)
+    a, b = json.loads(off.summary_path.read_text()), json.loads(found.summary_path.read_text())
+    assert abs(b["time_offset_s"] - 1234.5) < 0.025
+    assert b["rotation_residual_median_deg"] < 0.5 * a["rotation_residual_median_deg"]
+    assert found.trusted and abs(found.scale_mm_per_unit / tp.true_scale_mm_per_unit - 1) < 0.01
+    assert b["time_offset_search"]["cost"] < b["time_offset_search"]["cost_at_stated"]
