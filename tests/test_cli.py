@@ -89,6 +89,8 @@ OUT_COMMANDS = {
     "register": ["cloud.ply", "--ct", "ct_mesh.ply"],
     "errormap": ["cloud.ply"],
     "export": ["runs/x", "--slicer"],  # its output folder option is --slicer
+    "batch": ["cohort.yaml"],
+    "phantom-cohort": [],
 }
 
 
