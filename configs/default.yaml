@@ -150,8 +150,17 @@ phantom:
   write_ct: true
 # Stage 1: keyframes, masks, undistortion.
 frames:
-  # Target number of keyframes (0 = keep every frame that passes the sharpness test).
-  max_frames: 60
+  # Most keyframes (0 = no cap). Keyframes are chosen by view change (``min_view_change``);
+  # this only caps a long video, and a cap that leaves a view change above
+  # ``max_view_change`` between neighbouring keyframes logs a warning (the SfM track may break).
+  max_frames: 200
+  # Drop a frame whose view moved less than this fraction of the image width since the last
+  # kept frame (median optical flow inside the field of view, accumulated over frames): an almost
+  # stationary scope adds nothing, while a moving one keeps every frame needed for overlap.
+  min_view_change: 0.0005
+  # Largest view change (fraction of the image width) between neighbouring keyframes that
+  # sequential matching is expected to bridge; ``max_frames`` that forces larger gaps warns.
+  max_view_change: 0.12
   # Take every ``stride``-th frame before selection (0 = choose by motion and ``max_frames``).
   stride: 0
   # Resize frames so that their longer side is at most this many pixels (0 = keep size).
@@ -190,6 +199,9 @@ frames:
   specular_min_area_px: 4
 # Stage 2: structure from motion.
 sfm:
+  # Correspondences: ``sift`` (pycolmap SIFT), ``flow`` (grid corners tracked by DIS optical
+  # flow, keypoints shared across frames) or ``sift+flow`` (both, verified together).
+  matcher: sift+flow
   # Fail the stage when fewer than this fraction of keyframes is registered (0..1).
   min_registered_fraction: 0.5
   # Most SIFT features per image.
@@ -197,8 +209,45 @@ sfm:
   # SIFT detection threshold (COLMAP default 0.0067); lower finds more features on the
   # weak texture of mucosa.
   sift_peak_threshold: 0.004
-  # Match each keyframe with this many following keyframes.
+  # SIFT descriptors pooled over several domain sizes (COLMAP's DSP-SIFT).
+  sift_domain_size_pooling: false
+  # Estimate the affine shape of SIFT keypoints (COLMAP's covariant detector).
+  sift_affine_shape: false
+  # Match SIFT over every pair of keyframes up to this many keyframes (a scope that returns
+  # to a place overlaps with frames far apart in time); above it, a sequential window.
+  exhaustive_max_frames: 150
+  # Match each keyframe with this many following keyframes (above ``exhaustive_max_frames``).
   sequential_overlap: 10
+  # Cell size of the optical-flow keypoint grid (px of the keyframes); one keypoint per cell.
+  flow_grid_px: 8
+  # Match flow tracks between keyframes up to this many steps apart.
+  flow_window: 4
+  # Largest forward-backward flow error of a tracked point (px); larger ones end the track.
+  flow_fb_max_px: 1.0
+  # Smallest minimum eigenvalue of the 5x5 structure tensor of a seeded flow keypoint (OpenCV
+  # ``cornerMinEigenVal`` units); flat pixels are not seeded.
+  flow_min_eig: 0.0001
+  # Smallest normalised cross-correlation (-1..1) of the 11x11 patches at both ends of a
+  # flow step of one point.
+  flow_min_ncc: 0.5
+  # End every track between two keyframes where fewer than this fraction of the consistent
+  # flow points has patches that correlate by ``flow_min_ncc``: flow between two places that
+  # look alike (a cut to another passage) is smooth, passes the forward-backward check and even
+  # geometric verification, but fewer of its patches agree (65 % across a phantom cut, >= 80 %
+  # between neighbouring real sinus keyframes).
+  flow_min_agreeing: 0.72
+  # End every track between two keyframes where fewer than this fraction of the tracked points
+  # survives (the frames do not overlap).
+  flow_min_survival: 0.1
+  # DIS optical-flow preset (``ultrafast``, ``fast``, ``medium``).
+  flow_preset: ultrafast
+  # Finest pyramid level of DIS (0 = full resolution, 1 = half; -1 = the preset's).
+  flow_finest_scale: 0
+  # Refine each tracked point by Lucas-Kanade with a window of this many pixels, started from
+  # the DIS flow (0 = DIS only).
+  flow_refine_lk_px: 0
+  # Keep every model of at least this many registered keyframes as a fragment.
+  min_fragment_frames: 5
   # Also match keyframes 2^k apart (COLMAP's default True). Off: a forward-moving scope
   # sees a frame 16 or 32 steps ahead from far away, and those long pairs add few inliers.
   quadratic_overlap: false

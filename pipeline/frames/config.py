@@ -9,8 +9,19 @@ from dataclasses import dataclass
 class FramesConfig:
     """Keyframe selection, masking and undistortion."""
 
-    max_frames: int = 60
-    """Target number of keyframes (0 = keep every frame that passes the sharpness test)."""
+    max_frames: int = 200
+    """Most keyframes (0 = no cap). Keyframes are chosen by view change (``min_view_change``);
+    this only caps a long video, and a cap that leaves a view change above
+    ``max_view_change`` between neighbouring keyframes logs a warning (the SfM track may break)."""
+
+    min_view_change: float = 0.0005
+    """Drop a frame whose view moved less than this fraction of the image width since the last
+    kept frame (median optical flow inside the field of view, accumulated over frames): an almost
+    stationary scope adds nothing, while a moving one keeps every frame needed for overlap."""
+
+    max_view_change: float = 0.12
+    """Largest view change (fraction of the image width) between neighbouring keyframes that
+    sequential matching is expected to bridge; ``max_frames`` that forces larger gaps warns."""
 
     stride: int = 0
     """Take every ``stride``-th frame before selection (0 = choose by motion and ``max_frames``)."""

@@ -3,11 +3,16 @@
 Pipeline per run:
 
 1. read the source (mp4/avi/mkv/... through OpenCV, or a folder of images, sorted by name);
-2. score each frame: sharpness (variance of the Laplacian inside the field of view) and
-   motion (mean absolute difference of a 64 px grey thumbnail to the previous frame);
+2. score each frame: sharpness (variance of the Laplacian inside the field of view), motion
+   (mean absolute difference of a 64 px grey thumbnail to the previous frame) and view change
+   (median DIS optical flow to the previous frame on a 160 px thumbnail, as a fraction of the
+   width; a flow that fails its forward-backward check counts as a large change);
 3. drop blurred frames (sharpness below ``min_sharpness_ratio`` x the local median) and
-   stationary ones, then keep ``max_frames`` frames spread evenly along the cumulative motion
-   (the sharpest frame of each motion bin), or every ``stride``-th frame;
+   stationary ones (grey motion or view change since the last kept frame below
+   ``min_motion_px`` / ``min_view_change``): a moving scope keeps every frame, so neighbouring
+   keyframes overlap. Only above ``max_frames`` are frames thinned, evenly along the cumulative
+   view change (the sharpest of each bin), with a warning when that leaves a gap above
+   ``max_view_change``; or every ``stride``-th frame;
 4. undistort (OPENCV / OPENCV_FISHEYE) and resize; the output camera is PINHOLE;
 5. masks: a given mask image, or the detected circular field of view, minus dilated
    specular highlights; 255 = valid pixel.
@@ -33,6 +38,8 @@ log = get_logger(__name__)
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov", ".m4v", ".mpg", ".mpeg", ".wmv", ".webm"}
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
 THUMB_PX = 64
+FLOW_THUMB_PX = 160
+FLOW_FAILED_CHANGE = 0.25  # view change assigned to a frame pair whose flow is inconsistent
 
 
 @dataclass
@@ -199,14 +206,41 @@ def specular_mask(
     return spec > 0
 
 
+def view_change(prev: np.ndarray, cur: np.ndarray, mask: np.ndarray | None, dis) -> tuple[float, float]:
+    """How far the view moved between two grey thumbnails; ``(change, consistent)``.
+
+    ``change`` is the median optical-flow magnitude over the forward-backward consistent pixels
+    inside ``mask``, as a fraction of the thumbnail width; ``consistent`` the fraction of mask
+    pixels whose backward flow returns within 1 px. Under 30 % consistent, the flow is taken as
+    failed and the change as ``FLOW_FAILED_CHANGE`` (the frames barely overlap).
+    """
+    prev, cur = np.ascontiguousarray(prev), np.ascontiguousarray(cur)
+    h, w = cur.shape
+    fwd = dis.calc(prev, cur, None)
+    bwd = dis.calc(cur, prev, None)
+    yy, xx = np.mgrid[:h, :w].astype(np.float32)
+    mx, my = xx + fwd[..., 0], yy + fwd[..., 1]
+    back = cv2.remap(bwd, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(1e3, 1e3))
+    err = np.hypot(fwd[..., 0] + back[..., 0], fwd[..., 1] + back[..., 1])
+    valid = np.ones((h, w), bool) if mask is None else mask
+    ok = valid & (err < 1.0)
+    consistent = float(ok.sum() / max(1, valid.sum()))
+    if consistent < 0.3:
+        return FLOW_FAILED_CHANGE, consistent
+    mag = np.hypot(fwd[..., 0], fwd[..., 1])[ok]
+    return float(np.median(mag) / w), consistent
+
+
 def select_keyframes(
-    sharp: np.ndarray, motion: np.ndarray, cfg: FramesConfig
+    sharp: np.ndarray, motion: np.ndarray, cfg: FramesConfig, change: np.ndarray | None = None
 ) -> tuple[list[int], dict[int, str]]:
     """Indices of the keyframes and, for the rest, why they were dropped.
 
     Args:
         sharp: (N,) sharpness per frame.
-        motion: (N,) motion to the previous frame (motion[0] is ignored).
+        motion: (N,) grey-level motion to the previous frame (motion[0] is ignored).
+        change: (N,) view change to the previous frame (fraction of the width; change[0] is
+            ignored); None = thin by ``motion`` instead and skip the view-change rules.
     """
     n = len(sharp)
     dropped: dict[int, str] = {}
@@ -238,8 +272,19 @@ def select_keyframes(
             else:
                 keep.append(i)
         cand = keep
+    if change is not None and cfg.min_view_change > 0 and len(cand) > 1:
+        cum = np.concatenate([[0.0], np.cumsum(change[1:])])
+        keep = [cand[0]]
+        for i in cand[1:]:
+            moved = cum[i] - cum[keep[-1]]
+            if moved < cfg.min_view_change:
+                dropped[i] = f"view barely changed ({moved:.4f} < {cfg.min_view_change} of the width since {keep[-1]})"
+            else:
+                keep.append(i)
+        cand = keep
     if cfg.max_frames > 0 and len(cand) > cfg.max_frames and cfg.stride <= 1:
-        cum = np.concatenate([[0.0], np.cumsum(motion[1:])])
+        step = motion if change is None else change
+        cum = np.concatenate([[0.0], np.cumsum(step[1:])])
         c = cum[cand]
         edges = np.linspace(c[0], c[-1] + 1e-9, cfg.max_frames + 1)
         chosen = []
@@ -248,9 +293,24 @@ def select_keyframes(
             if in_bin:
                 chosen.append(max(in_bin, key=lambda i: sharp[i]))
         chosen_set = set(chosen)
+        # a fast stretch spans several bins and leaves some empty: fill up to max_frames by
+        # splitting the largest remaining gaps (in cumulative change), so the cap is reached
+        while len(chosen_set) < cfg.max_frames:
+            kept = sorted(chosen_set)
+            gaps = [(cum[b] - cum[a], a, b) for a, b in zip(kept, kept[1:])]
+            best = None
+            for _, a, b in sorted(gaps, reverse=True):
+                inner = [i for i in cand if a < i < b]
+                if inner:
+                    mid = 0.5 * (cum[a] + cum[b])
+                    best = min(inner, key=lambda i: abs(cum[i] - mid))
+                    break
+            if best is None:
+                break
+            chosen_set.add(best)
         for i in cand:
             if i not in chosen_set:
-                dropped[i] = "not the sharpest of its motion bin"
+                dropped[i] = f"thinned to frames.max_frames {cfg.max_frames} (not the sharpest of its motion bin)"
         cand = sorted(chosen_set)
     elif cfg.max_frames > 0 and len(cand) > cfg.max_frames:
         for i in cand[cfg.max_frames :]:
@@ -388,8 +448,11 @@ def run(cfg: FramesConfig, *, source: Path, intrinsics: Path, out_dir: Path, mas
     src = FrameSource(Path(source), cfg.name_format)
 
     # pass 1: sharpness, motion, mean frame
-    sharp, motion = [], []
+    sharp, motion, change, consistent = [], [], [], []
     prev = None
+    prev_flow = None
+    flow_mask = None
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
     mean_acc = None
     n_mean = 0
     width = height = None
@@ -412,6 +475,19 @@ def run(cfg: FramesConfig, *, source: Path, intrinsics: Path, out_dir: Path, mas
         thumb = cv2.resize(gray, thumb_size, interpolation=cv2.INTER_AREA).astype(np.float32)
         motion.append(0.0 if prev is None else float(np.mean(np.abs(thumb - prev))))
         prev = thumb
+        fsize = output_size(width, height, FLOW_THUMB_PX)
+        fthumb = cv2.resize(gray, fsize, interpolation=cv2.INTER_AREA)
+        if flow_mask is None and fixed_mask_src is not None:
+            flow_mask = cv2.resize(fixed_mask_src.astype(np.uint8), fsize, interpolation=cv2.INTER_NEAREST) > 0
+        if prev_flow is None:
+            change.append(0.0)
+            consistent.append(1.0)
+        else:
+            # without a mask image, dark pixels (border, lumen) carry no flow: leave them out
+            c, k = view_change(prev_flow, fthumb, flow_mask if flow_mask is not None else fthumb > cfg.fov_threshold, dis)
+            change.append(c)
+            consistent.append(k)
+        prev_flow = fthumb
         if mean_acc is None:
             mean_acc = small.astype(np.float64)
         else:
@@ -455,9 +531,23 @@ def run(cfg: FramesConfig, *, source: Path, intrinsics: Path, out_dir: Path, mas
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.fov_erode_px + 1,) * 2)
         fov = cv2.erode(fov.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
 
-    keep, dropped = select_keyframes(sharp_a, motion_a, cfg)
+    change_a = np.array(change)
+    keep, dropped = select_keyframes(sharp_a, motion_a, cfg, change_a)
     if not keep:
         raise InputError(f"{src.source}: no keyframe survived selection; lower frames.min_sharpness_ratio")
+    cum_change = np.concatenate([[0.0], np.cumsum(change_a[1:])])
+    gaps = np.diff(cum_change[keep]) if len(keep) > 1 else np.zeros(0)
+    overlap_warning = None
+    if len(gaps) and cfg.max_frames > 0 and len(dropped) and gaps.max() > cfg.max_view_change:
+        g = int(np.argmax(gaps))
+        thinned = any(r.startswith("thinned") for r in dropped.values())
+        if thinned:
+            overlap_warning = (
+                f"frames.max_frames {cfg.max_frames} leaves a view change of {gaps[g]:.2f} of the width between "
+                f"keyframes {src.name(keep[g])} and {src.name(keep[g + 1])} (> frames.max_view_change "
+                f"{cfg.max_view_change}): neighbouring keyframes may not overlap and SfM may split; raise frames.max_frames"
+            )
+            log.warning("%s", overlap_warning)
     log.info("frames: %d keyframes of %d source frames (%s field of view)", len(keep), n_src, fov_how)
 
     # pass 2: write keyframes
@@ -486,6 +576,8 @@ def run(cfg: FramesConfig, *, source: Path, intrinsics: Path, out_dir: Path, mas
                     "source_index": i,
                     "sharpness": sharp_a[i],
                     "motion": motion_a[i],
+                    "view_change": float(change_a[i]),
+                    "flow_consistent": float(consistent[i]),
                     "valid_fraction": float(valid.mean()),
                     "specular_fraction": spec_frac,
                 }
@@ -504,6 +596,8 @@ def run(cfg: FramesConfig, *, source: Path, intrinsics: Path, out_dir: Path, mas
         "undistorted": intr.is_distorted,
         "fov": fov_how,
         "fov_fraction": float(fov.mean()),
+        "max_view_change_between_keyframes": float(gaps.max()) if len(gaps) else 0.0,
+        "overlap_warning": overlap_warning,
         "frames": records,
         "dropped": {src.name(i): r for i, r in sorted(dropped.items())},
     }

@@ -4,10 +4,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+MATCHERS = ("sift", "flow", "sift+flow")
+
 
 @dataclass
 class SfmConfig:
-    """pycolmap feature extraction, sequential matching and incremental mapping."""
+    """Masked SIFT and optical-flow tracks, pycolmap verification and incremental mapping."""
+
+    matcher: str = "sift+flow"
+    """Correspondences: ``sift`` (pycolmap SIFT), ``flow`` (grid corners tracked by DIS optical
+    flow, keypoints shared across frames) or ``sift+flow`` (both, verified together)."""
 
     min_registered_fraction: float = 0.5
     """Fail the stage when fewer than this fraction of keyframes is registered (0..1)."""
@@ -19,8 +25,59 @@ class SfmConfig:
     """SIFT detection threshold (COLMAP default 0.0067); lower finds more features on the
     weak texture of mucosa."""
 
+    sift_domain_size_pooling: bool = False
+    """SIFT descriptors pooled over several domain sizes (COLMAP's DSP-SIFT)."""
+
+    sift_affine_shape: bool = False
+    """Estimate the affine shape of SIFT keypoints (COLMAP's covariant detector)."""
+
+    exhaustive_max_frames: int = 150
+    """Match SIFT over every pair of keyframes up to this many keyframes (a scope that returns
+    to a place overlaps with frames far apart in time); above it, a sequential window."""
+
     sequential_overlap: int = 10
-    """Match each keyframe with this many following keyframes."""
+    """Match each keyframe with this many following keyframes (above ``exhaustive_max_frames``)."""
+
+    flow_grid_px: int = 8
+    """Cell size of the optical-flow keypoint grid (px of the keyframes); one keypoint per cell."""
+
+    flow_window: int = 4
+    """Match flow tracks between keyframes up to this many steps apart."""
+
+    flow_fb_max_px: float = 1.0
+    """Largest forward-backward flow error of a tracked point (px); larger ones end the track."""
+
+    flow_min_eig: float = 1e-4
+    """Smallest minimum eigenvalue of the 5x5 structure tensor of a seeded flow keypoint (OpenCV
+    ``cornerMinEigenVal`` units); flat pixels are not seeded."""
+
+    flow_min_ncc: float = 0.5
+    """Smallest normalised cross-correlation (-1..1) of the 11x11 patches at both ends of a
+    flow step of one point."""
+
+    flow_min_agreeing: float = 0.72
+    """End every track between two keyframes where fewer than this fraction of the consistent
+    flow points has patches that correlate by ``flow_min_ncc``: flow between two places that
+    look alike (a cut to another passage) is smooth, passes the forward-backward check and even
+    geometric verification, but fewer of its patches agree (65 % across a phantom cut, >= 80 %
+    between neighbouring real sinus keyframes)."""
+
+    flow_min_survival: float = 0.1
+    """End every track between two keyframes where fewer than this fraction of the tracked points
+    survives (the frames do not overlap)."""
+
+    flow_preset: str = "ultrafast"
+    """DIS optical-flow preset (``ultrafast``, ``fast``, ``medium``)."""
+
+    flow_finest_scale: int = 0
+    """Finest pyramid level of DIS (0 = full resolution, 1 = half; -1 = the preset's)."""
+
+    flow_refine_lk_px: int = 0
+    """Refine each tracked point by Lucas-Kanade with a window of this many pixels, started from
+    the DIS flow (0 = DIS only)."""
+
+    min_fragment_frames: int = 5
+    """Keep every model of at least this many registered keyframes as a fragment."""
 
     quadratic_overlap: bool = False
     """Also match keyframes 2^k apart (COLMAP's default True). Off: a forward-moving scope

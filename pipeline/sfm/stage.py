@@ -1,15 +1,32 @@
-"""SfM stage: pycolmap SIFT (masked), sequential matching and incremental mapping.
+"""SfM stage: masked SIFT and optical-flow tracks, geometric verification, incremental mapping.
+
+Matching (``SfmConfig.matcher``):
+
+* ``sift``: pycolmap SIFT inside the masks, matched over every pair (up to
+  ``exhaustive_max_frames`` keyframes) or a sequential window;
+* ``flow``: grid corners tracked by DIS optical flow (:mod:`pipeline.sfm.flow`), shared by all
+  pairs of a frame so that COLMAP builds tracks over many frames;
+* ``sift+flow`` (default): both, as one keypoint list per image (SIFT first, then the flow
+  keypoints). The raw matches of every pair are verified together by pycolmap
+  (``verify_matches``), so a flow match counts only where it agrees with the epipolar geometry.
 
 The calibrated PINHOLE camera of the frames stage is shared by all images (``CameraMode.SINGLE``,
-prior focal length set) and kept fixed in bundle adjustment by default. The mapper is tuned for
-forward motion in a tube: a small initial triangulation angle and a large allowed forward
-component of the initial baseline. Of the models COLMAP returns, the one with the most registered
-images is kept; every keyframe outside it gets a reason.
+prior focal length set) and kept fixed in bundle adjustment by default (self-calibration drifts
+on forward motion in a tube). The mapper is tuned for that motion: a small initial triangulation
+angle and a large allowed forward component of the initial baseline.
+
+COLMAP may return several models where the track breaks. Every model of at least
+``min_fragment_frames`` images is kept as a *fragment*: ``fragments/<k>/`` holds its ``model/``,
+``cameras.json`` and ``sparse.ply`` (k = 0 is the largest), and ``sfm.json`` lists them. The
+largest fragment is also written at the top level (``model/``, ``cameras.json``, ``sparse.ply``)
+for the stages that use one model. ``min_registered_fraction`` applies to all fragments together.
 """
 
 from __future__ import annotations
 
+import logging
 import shutil
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,7 +36,8 @@ from pipeline.camera import load_intrinsics
 from pipeline.errors import InputError, StageFailed
 from pipeline.io_utils import atomic_dir, atomic_path, write_json
 from pipeline.log import get_logger
-from pipeline.sfm.config import SfmConfig
+from pipeline.sfm import flow as flow_tracks
+from pipeline.sfm.config import MATCHERS, SfmConfig
 
 log = get_logger(__name__)
 
@@ -37,6 +55,8 @@ class SfmResult:
     num_points: int = 0
     mean_reprojection_error_px: float = 0.0
     dropped: dict[str, str] = field(default_factory=dict)
+    fragments: list[dict] = field(default_factory=list)
+    """One entry per kept model (largest first), as in ``sfm.json``."""
 
     @property
     def registered_fraction(self) -> float:
@@ -110,21 +130,146 @@ def pose_matrix(rigid) -> np.ndarray:
     return T
 
 
+def _sift_options(cfg: SfmConfig, pycolmap):
+    ext = pycolmap.FeatureExtractionOptions()
+    ext.num_threads = 1 if cfg.deterministic else cfg.num_threads
+    ext.use_gpu = False
+    ext.sift.max_num_features = cfg.max_num_features
+    ext.sift.peak_threshold = cfg.sift_peak_threshold
+    ext.sift.domain_size_pooling = cfg.sift_domain_size_pooling
+    ext.sift.estimate_affine_shape = cfg.sift_affine_shape
+    return ext
+
+
+def image_pairs(n: int, cfg: SfmConfig) -> list[tuple[int, int]]:
+    """Index pairs ``(i, j)``, ``i < j``, to match among ``n`` keyframes in temporal order.
+
+    Every pair when ``n <= exhaustive_max_frames`` (a scope that comes back to a place it saw
+    before overlaps with frames far apart in time), otherwise a sequential window of
+    ``sequential_overlap`` frames (plus 2^k steps with ``quadratic_overlap``).
+    """
+    if n <= cfg.exhaustive_max_frames:
+        return [(i, j) for i in range(n) for j in range(i + 1, n)]
+    pairs = set()
+    for i in range(n):
+        for k in range(1, cfg.sequential_overlap + 1):
+            if i + k < n:
+                pairs.add((i, i + k))
+        if cfg.quadratic_overlap:
+            k = 2
+            while i + k < n:
+                pairs.add((i, i + k))
+                k *= 2
+    return sorted(pairs)
+
+
+def _read_gray_and_masks(frames_dir: Path, names: list[str]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    import cv2
+
+    grays, masks = [], []
+    for n in names:
+        g = cv2.imread(str(frames_dir / "images" / n), cv2.IMREAD_GRAYSCALE)
+        if g is None:
+            raise InputError(f"cannot read keyframe {frames_dir / 'images' / n}; rerun the frames stage")
+        grays.append(g)
+        m = cv2.imread(str(frames_dir / "masks" / n), cv2.IMREAD_GRAYSCALE)
+        masks.append(np.ones(g.shape, bool) if m is None else m > 127)
+    return grays, masks
+
+
+def _add_flow_matches(db, cfg: SfmConfig, tracks: flow_tracks.FlowTracks, ids: list[int], pairs: set[tuple[int, int]],
+                      use_sift: bool) -> dict:
+    """Append the flow keypoints after each image's SIFT keypoints and their matches to each pair."""
+    offset = []
+    for k, image_id in enumerate(ids):
+        pts = tracks.keypoints[k].astype(np.float32) + 0.5  # COLMAP: pixel centres at +0.5
+        # affine shape of an isotropic keypoint of the grid's scale (only x, y matter to the mapper)
+        s = float(cfg.flow_grid_px) / 2
+        flow_kp = np.zeros((len(pts), 6), np.float32)
+        flow_kp[:, :2] = pts
+        flow_kp[:, 2] = s
+        flow_kp[:, 5] = s
+        if use_sift and db.exists_keypoints(image_id):
+            sift_kp = db.read_keypoints(image_id)
+            if sift_kp.shape[1] != 6:
+                full = np.zeros((len(sift_kp), 6), np.float32)
+                full[:, :2] = sift_kp[:, :2]
+                full[:, 2] = full[:, 5] = 1.0
+                sift_kp = full
+        else:
+            sift_kp = np.zeros((0, 6), np.float32)
+        offset.append(len(sift_kp))
+        kp = np.concatenate([sift_kp, flow_kp]).astype(np.float32)
+        if db.exists_keypoints(image_id):
+            db.update_keypoints(image_id, kp)
+        else:
+            db.write_keypoints(image_id, kp)
+    added = 0
+    n = len(ids)
+    for i in range(n):
+        for j in range(i + 1, min(n, i + cfg.flow_window + 1)):
+            m = tracks.matches(i, j)
+            if len(m) < cfg.min_num_matches:
+                continue
+            m = m.astype(np.int64)
+            m[:, 0] += offset[i]
+            m[:, 1] += offset[j]
+            a, b = ids[i], ids[j]
+            old = np.zeros((0, 2), np.int64)
+            if db.exists_matches(a, b):
+                old = db.read_matches(a, b).astype(np.int64)
+                db.delete_matches(a, b)
+            db.write_matches(a, b, np.concatenate([old, m]).astype(np.uint32))
+            pairs.add((i, j))
+            added += len(m)
+    return {"flow_raw_matches": added, "flow_mean_track_length": tracks.mean_track_length(),
+            "flow_keypoints_per_frame": float(np.mean([len(k) for k in tracks.keypoints])),
+            "flow_survival_median": float(np.median(tracks.survived)) if tracks.survived else 0.0,
+            "flow_fb_error_median_px": float(np.nanmedian(tracks.fb_error_px)) if tracks.fb_error_px else 0.0}
+
+
+def _write_model(rec, names_all: list[str], dropped: dict[str, str], folder: Path) -> tuple[Path, Path, list[dict]]:
+    """``model/``, ``cameras.json`` and ``sparse.ply`` of one reconstruction into ``folder``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    images = []
+    reg = {rec.image(i).name: i for i in rec.reg_image_ids()}
+    for n in sorted(reg):
+        T = pose_matrix(rec.image(reg[n]).cam_from_world())
+        images.append({"name": Path(n).stem, "cam_from_world": T.tolist(), "center": (-T[:3, :3].T @ T[:3, 3]).tolist()})
+    with atomic_dir(folder / "model") as tmp:
+        rec.write_binary(str(tmp))
+    cameras_path = write_json(
+        folder / "cameras.json",
+        {
+            "images": images,
+            "registered": len(reg),
+            "total": len(names_all),
+            "dropped": {Path(k).stem: v for k, v in dropped.items() if k not in reg},
+            "units": "sfm (arbitrary scale)",
+        },
+    )
+    with atomic_path(folder / "sparse.ply") as tmp:
+        rec.export_PLY(str(tmp))
+    return cameras_path, folder / "sparse.ply", images
+
+
 def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
-    """Register the keyframes of ``frames_dir`` and write the largest COLMAP model.
+    """Register the keyframes of ``frames_dir``; write the largest model and every fragment.
 
     Args:
         cfg: stage configuration.
         frames_dir: output of the frames stage (``images/``, ``masks/``, ``camera.yaml``).
-        out_dir: stage folder; receives ``model/``, ``cameras.json``, ``sparse.ply``, ``sfm.json``.
+        out_dir: stage folder; receives ``model/``, ``cameras.json``, ``sparse.ply`` (largest
+            model), ``fragments/<k>/`` (each kept model) and ``sfm.json``.
 
     Raises:
-        StageFailed: mapping failed or registered fewer than ``min_registered_fraction``.
+        StageFailed: mapping failed or all fragments together registered fewer than
+            ``min_registered_fraction`` of the keyframes.
     """
     import pycolmap
 
-    import logging
-
+    if cfg.matcher not in MATCHERS:
+        raise InputError(f"sfm.matcher {cfg.matcher!r} is not one of {', '.join(MATCHERS)}")
     if not log.isEnabledFor(logging.DEBUG):  # COLMAP's glog chatter only at -v
         pycolmap.logging.minloglevel = 1
     frames_dir, out_dir = Path(frames_dir), Path(out_dir)
@@ -132,12 +277,16 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
     intr = load_intrinsics(frames_dir / "camera.yaml")
     if intr.model != "PINHOLE":
         raise InputError(f"{frames_dir / 'camera.yaml'}: expected the PINHOLE camera of the frames stage")
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
     out_dir.mkdir(parents=True, exist_ok=True)
     work = out_dir / "work"
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     db_path = work / "database.db"
     mask_dir = _prepare_masks(frames_dir, names, work)
+    use_sift = "sift" in cfg.matcher
+    use_flow = "flow" in cfg.matcher
 
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "PINHOLE"
@@ -146,33 +295,71 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
     reader.camera_params = ",".join(repr(float(v)) for v in (intr.fx, intr.fy, intr.cx + 0.5, intr.cy + 0.5))
     if mask_dir is not None:
         reader.mask_path = str(mask_dir)
-    ext = pycolmap.FeatureExtractionOptions()
-    ext.num_threads = 1 if cfg.deterministic else cfg.num_threads
-    ext.use_gpu = False
-    ext.sift.max_num_features = cfg.max_num_features
-    ext.sift.peak_threshold = cfg.sift_peak_threshold
-    log.info("sfm: extracting SIFT features of %d keyframes", len(names))
-    pycolmap.extract_features(
-        db_path,
-        frames_dir / "images",
-        image_names=names,
-        camera_mode=pycolmap.CameraMode.SINGLE,
-        reader_options=reader,
-        extraction_options=ext,
-        device=pycolmap.Device.cpu,
-    )
-    match = pycolmap.FeatureMatchingOptions()
-    match.num_threads = cfg.num_threads
-    match.use_gpu = False
-    pairing = pycolmap.SequentialPairingOptions()
-    pairing.overlap = cfg.sequential_overlap
-    pairing.quadratic_overlap = cfg.quadratic_overlap
-    pairing.num_threads = cfg.num_threads
-    log.info("sfm: sequential matching (overlap %d, quadratic %s)", cfg.sequential_overlap, cfg.quadratic_overlap)
+    if use_sift:
+        log.info("sfm: extracting SIFT features of %d keyframes", len(names))
+        pycolmap.extract_features(
+            db_path,
+            frames_dir / "images",
+            image_names=names,
+            camera_mode=pycolmap.CameraMode.SINGLE,
+            reader_options=reader,
+            extraction_options=_sift_options(cfg, pycolmap),
+            device=pycolmap.Device.cpu,
+        )
+    else:  # flow only: the images and the camera without features
+        pycolmap.Database.open(db_path).close()  # import_images wants an existing database
+        pycolmap.import_images(db_path, frames_dir / "images", camera_mode=pycolmap.CameraMode.SINGLE,
+                               image_names=names, options=reader)
+    timings["extract_s"] = time.perf_counter() - t0
+    db = pycolmap.Database.open(db_path)
+    try:
+        name_to_id = {img.name: img.image_id for img in db.read_all_images()}
+    finally:
+        db.close()
+    ids = [name_to_id[n] for n in names]
+    pairs: set[tuple[int, int]] = set()
     verify = pycolmap.TwoViewGeometryOptions()
     verify.ransac.random_seed = cfg.random_seed  # COLMAP's default (-1) seeds from the clock
-    pycolmap.match_sequential(db_path, matching_options=match, pairing_options=pairing,
-                              verification_options=verify, device=pycolmap.Device.cpu)
+    verify.min_num_inliers = cfg.min_num_matches
+    match_stats: dict = {}
+    t = time.perf_counter()
+    if use_sift:
+        pairs = set(image_pairs(len(names), cfg))
+        pairs_path = work / "sift_pairs.txt"
+        pairs_path.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in sorted(pairs)), encoding="utf-8")
+        match = pycolmap.FeatureMatchingOptions()
+        match.num_threads = cfg.num_threads
+        match.use_gpu = False
+        match.skip_geometric_verification = True  # verified below, together with the flow matches
+        imported = pycolmap.ImportedPairingOptions()
+        imported.match_list_path = str(pairs_path)
+        log.info("sfm: SIFT matching of %d image pairs", len(pairs))
+        pycolmap.match_image_pairs(db_path, matching_options=match, pairing_options=imported,
+                                   verification_options=verify, device=pycolmap.Device.cpu)
+    timings["sift_match_s"] = time.perf_counter() - t
+    if use_flow:
+        t = time.perf_counter()
+        log.info("sfm: optical-flow tracks through %d keyframes", len(names))
+        grays, masks = _read_gray_and_masks(frames_dir, names)
+        tracks = flow_tracks.track(grays, masks, grid_px=cfg.flow_grid_px, fb_max_px=cfg.flow_fb_max_px,
+                                   min_eig=cfg.flow_min_eig, preset=cfg.flow_preset,
+                                   finest_scale=None if cfg.flow_finest_scale < 0 else cfg.flow_finest_scale,
+                                   refine_lk_px=cfg.flow_refine_lk_px, min_ncc=cfg.flow_min_ncc,
+                                   min_agreeing=cfg.flow_min_agreeing,
+                                   min_survival=cfg.flow_min_survival)
+        del grays, masks
+        db = pycolmap.Database.open(db_path)
+        try:
+            match_stats = _add_flow_matches(db, cfg, tracks, ids, pairs, use_sift)
+        finally:
+            db.close()
+        timings["flow_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    verify_path = work / "pairs.txt"
+    verify_path.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in sorted(pairs)), encoding="utf-8")
+    log.info("sfm: geometric verification of %d image pairs", len(pairs))
+    pycolmap.verify_matches(db_path, verify_path, options=verify)
+    timings["verify_s"] = time.perf_counter() - t
 
     # feature and inlier-match statistics per image (inlier matches, not just verified pairs)
     db = pycolmap.Database.open(db_path)
@@ -200,103 +387,135 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
             inlier_per_image[n] += k
             best_pair[n] = max(best_pair[n], k)
     log.info("sfm: %d image pairs with >= %d inlier matches (%d inlier matches)", good_pairs, cfg.min_num_matches, total_inliers)
+    what = {"sift": "SIFT features", "flow": "flow-track features", "sift+flow": "features (SIFT + flow tracks)"}[cfg.matcher]
     if good_pairs == 0:
         raise StageFailed(
             "sfm",
-            f"no keyframe pair has {cfg.min_num_matches} inlier matches ({sum(keypoints.values())} SIFT features in "
+            f"no keyframe pair has {cfg.min_num_matches} inlier matches ({sum(keypoints.values())} {what} in "
             f"{len(names)} frames): the video is textureless, black or without overlap; check the frames in "
             f"{frames_dir / 'images'} or lower sfm.sift_peak_threshold",
         )
 
     log.info("sfm: incremental mapping")
+    t = time.perf_counter()
     maps_dir = work / "models"
     maps_dir.mkdir()
     models = pycolmap.incremental_mapping(db_path, frames_dir / "images", maps_dir, options=mapping_options(cfg, pycolmap))
+    timings["mapping_s"] = time.perf_counter() - t
     if not models:
         raise StageFailed(
             "sfm",
             f"incremental mapping found no initial pair ({good_pairs} matched pairs, best {max(best_pair.values())} "
             "inliers); the camera may not move enough between keyframes: use more frames or a larger stride",
         )
-    sizes = {k: m.num_reg_images() for k, m in models.items()}
-    best_key = max(sizes, key=lambda k: (sizes[k], models[k].num_points3D()))
-    rec = models[best_key]
-    reg_names = {rec.image(i).name: i for i in rec.reg_image_ids()}
-    other_model = {}
-    for k, m in models.items():
-        if k != best_key:
-            for i in m.reg_image_ids():
-                other_model[m.image(i).name] = (k, sizes[k])
-    dropped: dict[str, str] = {}
+    # largest first; ties by points, then by the first image name (a stable order for reruns)
+    order = sorted(models, key=lambda k: (-models[k].num_reg_images(), -models[k].num_points3D(),
+                                          min(models[k].image(i).name for i in models[k].reg_image_ids())))
+    kept = [k for k in order if models[k].num_reg_images() >= cfg.min_fragment_frames] or order[:1]
+    rec = models[kept[0]]
+    member: dict[str, int] = {}
+    for f, k in enumerate(kept):
+        for i in models[k].reg_image_ids():
+            member.setdefault(models[k].image(i).name, f)
+    small = {}
+    for k in order:
+        if k not in kept:
+            for i in models[k].reg_image_ids():
+                small.setdefault(models[k].image(i).name, models[k].num_reg_images())
+    reg_names = {rec.image(i).name for i in rec.reg_image_ids()}
+    dropped: dict[str, str] = {}  # keyframes outside the largest model
     for n in names:
         if n in reg_names:
             continue
-        if keypoints.get(n, 0) < 50:
-            dropped[n] = f"only {keypoints.get(n, 0)} SIFT features (texture-less, dark or blurred)"
+        if n in member:
+            f = member[n]
+            dropped[n] = (f"registered in fragment {f}, a separate, smaller model of "
+                          f"{models[kept[f]].num_reg_images()} images (the track broke)")
+        elif n in small:
+            dropped[n] = (f"registered in a separate model of {small[n]} images, below "
+                          f"sfm.min_fragment_frames {cfg.min_fragment_frames} (the track broke)")
+        elif keypoints.get(n, 0) < 50:
+            dropped[n] = f"only {keypoints.get(n, 0)} {what} (texture-less, dark or blurred)"
         elif best_pair[n] == 0:
-            dropped[n] = f"no neighbour with >= {cfg.min_num_matches} inlier matches ({keypoints[n]} features)"
-        elif n in other_model:
-            dropped[n] = f"registered in a separate, smaller model of {other_model[n][1]} images (the track broke)"
+            dropped[n] = f"no neighbour with >= {cfg.min_num_matches} inlier matches ({keypoints[n]} {what})"
         else:
             dropped[n] = f"pose not estimated ({best_pair[n]} inlier matches with its best neighbour)"
 
     registered, total = len(reg_names), len(names)
-    frac = registered / total
-    images = []
-    for n in sorted(reg_names):
-        img = rec.image(reg_names[n])
-        T = pose_matrix(img.cam_from_world())
-        images.append({"name": Path(n).stem, "cam_from_world": T.tolist(), "center": (-T[:3, :3].T @ T[:3, 3]).tolist()})
+    registered_all = len(member)
+    frac_all = registered_all / total
+    fragments = []
+    for f, k in enumerate(kept):
+        m = models[k]
+        fdir = out_dir / "fragments" / str(f)
+        frag_dropped = {n: (dropped.get(n) or f"registered in fragment {member[n]}") for n in names
+                        if n not in {m.image(i).name for i in m.reg_image_ids()}}
+        _write_model(m, names, frag_dropped, fdir)
+        frag_names = sorted(Path(m.image(i).name).stem for i in m.reg_image_ids())
+        fragments.append({
+            "id": f,
+            "path": f"fragments/{f}",
+            "frames": frag_names,
+            "registered": m.num_reg_images(),
+            "points": m.num_points3D(),
+            "mean_reprojection_error_px": float(m.compute_mean_reprojection_error()),
+            "mean_track_length": float(m.compute_mean_track_length()),
+        })
+    extra = sorted(models[k].num_reg_images() for k in order if k not in kept)
+    if extra:
+        log.info("sfm: %d model(s) below min_fragment_frames %d dropped (sizes %s)", len(extra), cfg.min_fragment_frames, extra)
+    if len(kept) > 1:
+        log.warning("sfm: the track broke into %d fragments of %s images; the largest is the main model",
+                    len(kept), ", ".join(str(fr["registered"]) for fr in fragments))
     cam = rec.cameras[next(iter(rec.cameras))]
+    timings["total_s"] = time.perf_counter() - t0
     summary = {
         "registered": registered,
         "total": total,
-        "registered_fraction": frac,
+        "registered_fraction": registered / total,
+        "registered_in_fragments": registered_all,
+        "registered_in_fragments_fraction": frac_all,
         "num_models": len(models),
-        "model_sizes": sorted(sizes.values(), reverse=True),
+        "model_sizes": [models[k].num_reg_images() for k in order],
         "num_points3D": rec.num_points3D(),
         "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
         "mean_track_length": float(rec.compute_mean_track_length()),
         "num_features": sum(keypoints.values()),
+        "num_verified_pairs_tried": len(pairs),
         "num_matched_pairs": good_pairs,
         "num_inlier_matches": total_inliers,
+        "matching": {"matcher": cfg.matcher, **match_stats},
         "camera": {"model": cam.model_name, "params": list(map(float, cam.params))},
+        "fragments": fragments,
         "dropped": {Path(k).stem: v for k, v in dropped.items()},
+        "timings": timings,
         "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
     }
-    log.info("sfm: registered %d of %d keyframes (%.0f %%), %d points", registered, total, 100 * frac, rec.num_points3D())
+    log.info("sfm: registered %d of %d keyframes (%.0f %%) in the largest model, %d in %d fragment(s), %d points, "
+             "mean track length %.2f", registered, total, 100 * registered / total, registered_all, len(kept),
+             rec.num_points3D(), summary["mean_track_length"])
 
-    with atomic_dir(out_dir / "model") as tmp:
-        rec.write_binary(str(tmp))
-    cameras_path = write_json(
-        out_dir / "cameras.json",
-        {
-            "images": images,
-            "registered": registered,
-            "total": total,
-            "dropped": summary["dropped"],
-            "units": "sfm (arbitrary scale)",
-        },
-    )
-    with atomic_path(out_dir / "sparse.ply") as tmp:
-        rec.export_PLY(str(tmp))
+    # the largest fragment also at the top level (the layout of a single-model run)
+    cameras_path, sparse_path, _ = _write_model(rec, names, dropped, out_dir)
     summary_path = write_json(out_dir / "sfm.json", summary)
     result = SfmResult(
         model_dir=out_dir / "model",
         cameras_path=cameras_path,
-        sparse_path=out_dir / "sparse.ply",
+        sparse_path=sparse_path,
         summary_path=summary_path,
         registered=registered,
         total=total,
         num_points=rec.num_points3D(),
         mean_reprojection_error_px=summary["mean_reprojection_error_px"],
         dropped=summary["dropped"],
+        fragments=fragments,
     )
-    if frac < cfg.min_registered_fraction:
+    if frac_all < cfg.min_registered_fraction:
         worst = "; ".join(f"{k}: {v}" for k, v in list(summary["dropped"].items())[:3])
         raise StageFailed(
             "sfm",
-            f"registered {registered} of {total} keyframes ({100 * frac:.0f} % < {100 * cfg.min_registered_fraction:.0f} %); "
+            f"registered {registered_all} of {total} keyframes ({100 * frac_all:.0f} % < "
+            f"{100 * cfg.min_registered_fraction:.0f} %) in {len(kept)} fragment(s); "
             f"e.g. {worst}. Details in {summary_path}",
         )
     return result

@@ -210,3 +210,54 @@ def test_fisheye_undistortion_keeps_the_whole_field_of_view():
     assert abs(out[:, 1].min() + 0.5) < 1.0 or abs(out[:, 0].min() + 0.5) < 1.0  # and just fits
     # the undistorted field of view holds as much as the crop-free output can
     assert und.mask(valid).mean() > crop.mask(valid).mean() * 0.6
+
+
+def test_view_change_measures_the_image_motion_and_flags_a_jump():
+    import cv2 as _cv2
+
+    from pipeline.frames.stage import FLOW_FAILED_CHANGE, view_change
+
+    dis = _cv2.DISOpticalFlow_create(_cv2.DISOPTICAL_FLOW_PRESET_FAST)
+    big = texture(240, 400, seed=3)
+    a = big[40:130, 40:200]
+    b = big[40:130, 44:204]  # the view moved 4 px of a 160 px wide thumbnail
+    change, consistent = view_change(a, b, None, dis)
+    assert abs(change - 4 / 160) < 0.004 and consistent > 0.8
+    still, _ = view_change(a, a.copy(), None, dis)
+    assert still < 0.002
+    other = texture(90, 160, seed=8)  # another place: no consistent flow
+    jump, k = view_change(a, other, None, dis)
+    assert jump == FLOW_FAILED_CHANGE and k < 0.3
+
+
+def test_keyframes_follow_the_view_change_and_a_cap_that_breaks_overlap_warns(tmp_path, caplog):
+    n = 40
+    change = np.full(n, 0.02)
+    change[10:20] = 0.0001  # the scope stops: these frames add nothing
+    change[30:] = 0.09  # the view turns fast: every frame is needed
+    cfg = FramesConfig(max_frames=0, min_sharpness_ratio=0.0, min_motion_px=0.0)
+    keep, dropped = select_keyframes(np.full(n, 1.0), np.full(n, 1.0), cfg, change)
+    assert all(i in keep for i in range(30, n)) and all(i in keep for i in range(0, 10))
+    assert sum(i in keep for i in range(10, 20)) <= 2 and all("view barely changed" in dropped[i] for i in range(11, 20) if i in dropped)
+    # a cap keeps exactly max_frames, spread by view change: the fast stretch keeps more frames
+    cfg = FramesConfig(max_frames=20, min_sharpness_ratio=0.0, min_motion_px=0.0, min_view_change=0.0)
+    keep, dropped = select_keyframes(np.full(n, 1.0), np.full(n, 1.0), cfg, change)
+    assert len(keep) == 20
+    assert sum(i >= 30 for i in keep) >= 8 and sum(10 <= i < 20 for i in keep) <= 2
+    assert all("max_frames" in r for r in dropped.values())
+    # through run(): a cap that leaves too large a gap is named in the log and in frames.json
+    src = tmp_path / "src"
+    src.mkdir()
+    for i in range(12):
+        _ = cv2.imwrite(str(src / f"f{i:02d}.png"), endoscope_frame(shift=6 * i, seed=0))
+    calib = write_calib(tmp_path / "calib.yaml")
+    res = run(FramesConfig(max_frames=3, max_view_change=0.05, min_sharpness_ratio=0.0), source=src, intrinsics=calib,
+              out_dir=tmp_path / "out")
+    info = json.loads(res.summary_path.read_text(encoding="utf-8"))
+    assert len(res.names) == 3 and info["overlap_warning"] and "raise frames.max_frames" in info["overlap_warning"]
+    assert info["max_view_change_between_keyframes"] > 0.05
+    assert any("max_frames" in r.message for r in caplog.records)
+    res = run(FramesConfig(max_frames=0, min_sharpness_ratio=0.0), source=src, intrinsics=calib, out_dir=tmp_path / "all")
+    info = json.loads(res.summary_path.read_text(encoding="utf-8"))
+    assert len(res.names) == 12 and info["overlap_warning"] is None
+    assert all(f["view_change"] > 0.02 for f in info["frames"][1:])  # 6 px of 160 per frame

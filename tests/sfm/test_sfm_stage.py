@@ -92,3 +92,41 @@ def test_dropped_frames_get_reasons_and_the_fraction_is_enforced(phantom_frames,
     assert all(("features" in r) or ("inlier" in r) for r in res.dropped.values())
     with pytest.raises(StageFailed, match="registered 16 of 22"):
         sfm(SfmConfig(min_registered_fraction=0.9), frames_dir=fdir, out_dir=tmp_path / "sfm2")
+
+
+def test_a_broken_track_gives_fragments_with_their_own_files(phantom_frames, tmp_path):
+    """Two unrelated phantom passages in one keyframe folder: two fragments, largest on top."""
+    import shutil
+
+    fdir = tmp_path / "frames"
+    shutil.copytree(phantom_frames / "frames", fdir)
+    other = tmp_path / "other"
+    make_small_phantom(other / "ph", seed=11, frames=10, path_length_mm=6.0, size=(160, 128))
+    frames(FramesConfig(), source=other / "ph" / "frames", intrinsics=other / "ph" / "intrinsics.yaml",
+           out_dir=other / "frames", mask=other / "ph" / "mask.png")
+    second = sorted((other / "frames" / "images").glob("*.png"))
+    assert len(second) >= 8
+    for k, p in enumerate(second):  # after the first passage in name (= time) order
+        shutil.copyfile(p, fdir / "images" / f"{200 + k:05d}.png")
+        shutil.copyfile(other / "frames" / "masks" / p.name, fdir / "masks" / f"{200 + k:05d}.png")
+    total = 16 + len(second)
+    res = sfm(SfmConfig(min_registered_fraction=0.9), frames_dir=fdir, out_dir=tmp_path / "sfm")
+    summary = json.loads(res.summary_path.read_text(encoding="utf-8"))
+    frags = summary["fragments"]
+    assert [f["registered"] for f in frags] == [16, len(second)]
+    assert res.registered == 16 and summary["registered_in_fragments"] == total == res.total
+    first_names = {f"{i:05d}" for i in range(16)}
+    assert set(frags[0]["frames"]) == first_names and not first_names & set(frags[1]["frames"])
+    for f in frags:
+        d = tmp_path / "sfm" / f["path"]
+        assert (d / "model" / "images.bin").is_file() and (d / "sparse.ply").stat().st_size > 0
+        cams = json.loads((d / "cameras.json").read_text(encoding="utf-8"))
+        assert sorted(im["name"] for im in cams["images"]) == f["frames"] and f["points"] > 100
+    # the top level is the largest fragment (the single-model layout)
+    top = json.loads(res.cameras_path.read_text(encoding="utf-8"))
+    assert top["images"] == json.loads((tmp_path / "sfm" / "fragments" / "0" / "cameras.json").read_text())["images"]
+    assert all("fragment 1" in res.dropped[n] for n in frags[1]["frames"])
+    # a fragment below min_fragment_frames is not kept, and the fraction counts kept fragments only
+    with pytest.raises(StageFailed, match=f"registered 16 of {total}"):
+        sfm(SfmConfig(min_registered_fraction=0.9, min_fragment_frames=len(second) + 1), frames_dir=fdir,
+            out_dir=tmp_path / "sfm2")

@@ -1,0 +1,237 @@
+"""Dense optical-flow tracks for SfM on low-texture tissue.
+
+SIFT finds ~300 keypoints on a 640x360 sinus frame; optical flow follows the smooth mucosa
+wherever it has any gradient. The tracker keeps one set of keypoints per frame that is SHARED by
+every pair the frame takes part in, so COLMAP's correspondence graph links them into tracks that
+span many frames (per-pair keypoints would give two-view tracks, which do not help the mapper):
+
+1. frame 0 is seeded with the best corner (largest minimum eigenvalue of the structure tensor)
+   of each ``grid_px`` cell inside the mask;
+2. every point of frame ``i`` is moved into frame ``i+1`` by DIS optical flow (OpenCV), and kept
+   only where the backward flow brings it back within ``fb_max_px`` (forward-backward check)
+   and both ends lie in the masks; survivors become keypoints of frame ``i+1`` with the same
+   track id, at their sub-pixel position;
+3. grid cells of frame ``i+1`` left empty are seeded anew; a tracked point that falls into a cell
+   already taken by an older track is dropped (tracks converge where the view recedes).
+
+Two frames ``i < j`` with ``j - i <= window`` are matched by their common track ids. The
+matches are raw: geometric verification (pycolmap) decides which survive.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+
+
+@dataclass
+class FlowTracks:
+    """Keypoints per frame and the track each one belongs to.
+
+    Attributes:
+        keypoints: per frame, (K_i, 2) float32 pixel positions (OpenCV convention: pixel
+            centres at integers).
+        track_ids: per frame, (K_i,) int64 track id of each keypoint (unique within a frame).
+        fb_error_px: per consecutive pair ``(i, i+1)``, the median forward-backward error of the
+            accepted points.
+        survived: per consecutive pair, the fraction of frame ``i``'s points that survived.
+    """
+
+    keypoints: list[np.ndarray] = field(default_factory=list)
+    track_ids: list[np.ndarray] = field(default_factory=list)
+    fb_error_px: list[float] = field(default_factory=list)
+    survived: list[float] = field(default_factory=list)
+
+    def matches(self, i: int, j: int) -> np.ndarray:
+        """(M, 2) uint32 indices into keypoints[i], keypoints[j] of their common tracks."""
+        common, ia, ib = np.intersect1d(self.track_ids[i], self.track_ids[j], assume_unique=True, return_indices=True)
+        return np.stack([ia, ib], 1).astype(np.uint32) if len(common) else np.zeros((0, 2), np.uint32)
+
+    def mean_track_length(self) -> float:
+        """Mean number of frames per track (tracks seen in one frame only excluded)."""
+        if not self.track_ids:
+            return 0.0
+        _, counts = np.unique(np.concatenate(self.track_ids), return_counts=True)
+        counts = counts[counts > 1]
+        return float(counts.mean()) if len(counts) else 0.0
+
+
+def dis_flow(preset: str = "medium"):
+    """A DIS optical-flow object of the named preset (``ultrafast``, ``fast``, ``medium``)."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown DIS preset {preset!r}; use one of {', '.join(PRESETS)}")
+    return cv2.DISOpticalFlow_create(PRESETS[preset])
+
+
+def _sample(flow: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Bilinear sample of an (H, W, 2) flow at (N, 2) points (OpenCV pixel convention)."""
+    n = len(pts)
+    if n == 0:
+        return np.zeros((0, 2), np.float32)
+    # remap wants a 2-D map of < 32767 per side: lay the points out in rows of 1024
+    cols = min(n, 1024)
+    rows = -(-n // cols)
+    m = np.zeros((rows * cols, 2), np.float32)
+    m[:n] = pts
+    m = m.reshape(rows, cols, 2)
+    fx = cv2.remap(flow[..., 0], m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    fy = cv2.remap(flow[..., 1], m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.stack([fx.ravel()[:n], fy.ravel()[:n]], 1)
+
+
+def _patches(img: np.ndarray, pts: np.ndarray, radius: int) -> np.ndarray:
+    """(N, (2r+1)^2) float32 bilinear patches of ``img`` centred on ``pts``."""
+    d = np.arange(-radius, radius + 1, dtype=np.float32)
+    dx, dy = np.meshgrid(d, d)
+    mx = (pts[:, 0:1] + dx.ravel()[None]).astype(np.float32)
+    my = (pts[:, 1:2] + dy.ravel()[None]).astype(np.float32)
+    return cv2.remap(img.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def patch_ncc(a: np.ndarray, pa: np.ndarray, b: np.ndarray, pb: np.ndarray, radius: int = 3) -> np.ndarray:
+    """Normalised cross-correlation of the patches around ``pa`` in ``a`` and ``pb`` in ``b``; (N,).
+
+    Invariant to gain and offset (lighting falloff); a flat patch scores 0.
+    """
+    if len(pa) == 0:
+        return np.zeros(0, np.float32)
+    out = np.empty(len(pa), np.float32)
+    for s in range(0, len(pa), 4096):  # remap maps must stay < 32767 wide
+        x = _patches(a, pa[s : s + 4096], radius)
+        y = _patches(b, pb[s : s + 4096], radius)
+        x -= x.mean(1, keepdims=True)
+        y -= y.mean(1, keepdims=True)
+        den = np.sqrt((x * x).sum(1) * (y * y).sum(1))
+        out[s : s + 4096] = np.where(den > 1e-6, (x * y).sum(1) / np.maximum(den, 1e-6), 0.0)
+    return out
+
+
+def _inside(mask: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    h, w = mask.shape
+    x = np.round(pts[:, 0]).astype(np.int64)
+    y = np.round(pts[:, 1]).astype(np.int64)
+    ok = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+    out = np.zeros(len(pts), bool)
+    out[ok] = mask[y[ok], x[ok]]
+    return out
+
+
+def _cells(pts: np.ndarray, grid_px: int, w: int) -> np.ndarray:
+    cx = np.floor(pts[:, 0] / grid_px).astype(np.int64)
+    cy = np.floor(pts[:, 1] / grid_px).astype(np.int64)
+    return cy * (w // grid_px + 2) + cx
+
+
+def grid_corners(gray: np.ndarray, mask: np.ndarray, grid_px: int, min_eig: float) -> tuple[np.ndarray, np.ndarray]:
+    """Best corner of each ``grid_px`` cell inside ``mask``; returns (points (N, 2), cell ids)."""
+    h, w = gray.shape
+    eig = cv2.cornerMinEigenVal(gray, 5, 3)
+    eig[~mask] = -1.0
+    gh, gw = h // grid_px, w // grid_px
+    blocks = eig[: gh * grid_px, : gw * grid_px].reshape(gh, grid_px, gw, grid_px).transpose(0, 2, 1, 3)
+    blocks = blocks.reshape(gh, gw, grid_px * grid_px)
+    arg = blocks.argmax(2)
+    best = np.take_along_axis(blocks, arg[..., None], 2)[..., 0]
+    gy, gx = np.nonzero(best > min_eig)
+    a = arg[gy, gx]
+    pts = np.stack([gx * grid_px + a % grid_px, gy * grid_px + a // grid_px], 1).astype(np.float32)
+    return pts, _cells(pts, grid_px, w)
+
+
+def track(
+    grays: list[np.ndarray],
+    masks: list[np.ndarray],
+    *,
+    grid_px: int = 8,
+    fb_max_px: float = 1.0,
+    min_eig: float = 1e-4,
+    preset: str = "medium",
+    finest_scale: int | None = None,
+    refine_lk_px: int = 0,
+    min_ncc: float = 0.5,
+    min_agreeing: float = 0.72,
+    min_survival: float = 0.1,
+    ncc_radius: int = 5,
+) -> FlowTracks:
+    """Track grid corners through consecutive frames (see the module docstring).
+
+    Args:
+        grays: frames in temporal order, (H, W) uint8.
+        masks: (H, W) bool valid-pixel masks, one per frame.
+        grid_px: cell size of the keypoint grid (px); at most one keypoint per cell.
+        fb_max_px: largest forward-backward error of an accepted point (px).
+        min_eig: smallest minimum eigenvalue of the 5x5 structure tensor of a seeded point
+            (OpenCV's normalised units; texture-less pixels are not seeded).
+        preset: DIS preset.
+        finest_scale: DIS finest pyramid level (0 = full resolution; None = the preset's).
+        refine_lk_px: when > 0, refine each flow end point by pyramidal Lucas-Kanade with a
+            window of this many pixels (started from the DIS flow), both ways.
+    """
+    if len(grays) != len(masks):
+        raise ValueError("one mask per frame")
+    dis = dis_flow(preset)
+    if finest_scale is not None:
+        dis.setFinestScale(int(finest_scale))
+    lk = dict(winSize=(refine_lk_px, refine_lk_px), maxLevel=1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01))
+    out = FlowTracks()
+    if not grays:
+        return out
+    h, w = grays[0].shape
+    pts, _ = grid_corners(np.ascontiguousarray(grays[0]), masks[0], grid_px, min_eig)
+    ids = np.arange(len(pts), dtype=np.int64)
+    next_id = len(pts)
+    out.keypoints.append(pts)
+    out.track_ids.append(ids)
+    for i in range(len(grays) - 1):
+        a, b = np.ascontiguousarray(grays[i]), np.ascontiguousarray(grays[i + 1])
+        fwd = dis.calc(a, b, None)
+        bwd = dis.calc(b, a, None)
+        q = pts + _sample(fwd, pts)
+        back = q + _sample(bwd, q)
+        st = np.ones(len(pts), bool)
+        if refine_lk_px > 0 and len(pts) and len(q):
+            q, st1, _ = cv2.calcOpticalFlowPyrLK(a, b, pts.reshape(-1, 1, 2), q.reshape(-1, 1, 2).astype(np.float32), **lk)
+            back = q + _sample(bwd, q.reshape(-1, 2)).reshape(-1, 1, 2)
+            back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, q, back.astype(np.float32), **lk)
+            q, back = q.reshape(-1, 2), back.reshape(-1, 2)
+            st = (st1.ravel() > 0) & (st2.ravel() > 0)
+        err = np.linalg.norm(back - pts, axis=1)
+        ok = st & (err < fb_max_px) & _inside(masks[i + 1], q) & np.all(np.isfinite(q), 1)
+        if ok.any():
+            idx = np.nonzero(ok)[0]
+            ncc = patch_ncc(a, pts[idx], b, q[idx], ncc_radius)
+            if np.mean(ncc >= min_ncc) < min_agreeing:
+                ok[:] = False
+            else:
+                ok[idx[ncc < min_ncc]] = False
+        if len(ok) and ok.mean() < min_survival:
+            ok[:] = False
+        out.survived.append(float(ok.mean()) if len(ok) else 0.0)
+        out.fb_error_px.append(float(np.median(err[ok])) if ok.any() else float("nan"))
+        q, qid = q[ok], ids[ok]
+        # one point per cell: older tracks (smaller id) win, so long tracks live on
+        order = np.argsort(qid, kind="stable")
+        q, qid = q[order], qid[order]
+        cells = _cells(q, grid_px, w)
+        _, first = np.unique(cells, return_index=True)
+        first.sort()
+        q, qid, cells = q[first], qid[first], cells[first]
+        new, new_cells = grid_corners(b, masks[i + 1], grid_px, min_eig)
+        fresh = ~np.isin(new_cells, cells)
+        new = new[fresh]
+        new_ids = np.arange(next_id, next_id + len(new), dtype=np.int64)
+        next_id += len(new)
+        pts = np.concatenate([q, new]).astype(np.float32)
+        ids = np.concatenate([qid, new_ids])
+        out.keypoints.append(pts)
+        out.track_ids.append(ids)
+    return out

@@ -1,0 +1,193 @@
+"""SfM on the shared real sinus clips, one row per matching choice.
+
+For each clip (``sinus-seq381-part1``, ``sinus-seq35`` under ``../shared/data``) the frames stage
+runs once with its defaults; then the sfm stage runs once per matching variant on the same
+keyframes. Per row: keyframes, registered frames in the largest model and in all fragments,
+model sizes, 3-D points, mean track length, reprojection error, sfm time, and the camera-centre
+error against the original authors' trajectory (``motion.yaml``) after a similarity fit, as %
+of its path length (rms, median, max).
+
+Usage::
+
+    OMP_NUM_THREADS=2 nice -n 10 .venv/bin/python scripts/bench_real_sfm.py \\
+        --out benchmarks/real_sfm [--clips sinus-seq381-part1 sinus-seq35] [--variants default sift]
+
+Writes ``<out>.json`` (rows plus a ``meta`` line: versions, commit, machine) and ``<out>.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from pipeline.frames import FramesConfig  # noqa: E402
+from pipeline.frames import run as run_frames  # noqa: E402
+from pipeline.sfm import SfmConfig  # noqa: E402
+from pipeline.sfm import run as run_sfm  # noqa: E402
+from pipeline.sfm.reference import centre_error, load_reference_folder  # noqa: E402
+
+DATA = ROOT.parent / "shared" / "data"
+
+# name -> (description, SfmConfig overrides)
+VARIANTS: dict[str, tuple[str, dict]] = {
+    "sift-seq": ("SIFT, sequential window 10 (the previous default matching)", {"matcher": "sift", "exhaustive_max_frames": 0}),
+    "sift": ("SIFT, all pairs", {"matcher": "sift"}),
+    "sift-dsp-affine": ("SIFT with domain-size pooling + affine shape, all pairs",
+                        {"matcher": "sift", "sift_domain_size_pooling": True, "sift_affine_shape": True}),
+    "flow": ("optical-flow tracks only (DIS, shared grid keypoints)", {"matcher": "flow"}),
+    "default": ("SIFT all pairs + optical-flow tracks (the default)", {}),
+    "flow-halfres": ("SIFT + flow with DIS at half resolution (medium preset)",
+                     {"flow_finest_scale": 1, "flow_preset": "medium"}),
+}
+
+
+def calibration(data: Path, out: Path) -> Path:
+    """PINHOLE calibration YAML from ``camera_intrinsics_per_view`` (f, cx, cy or fx, fy, cx, cy)."""
+    v = [float(s) for s in (data / "camera_intrinsics_per_view").read_text(encoding="utf-8").split()]
+    # sinus-seq35 holds one view's fx, fy, cx, cy; sinus-seq381-part1 f, cx, cy per view (see SOURCE.txt)
+    if len(v) == 4:
+        fx, fy, cx, cy = v
+    else:
+        fx = fy = v[0]
+        cx, cy = v[1], v[2]
+    out.write_text(yaml.safe_dump({"model": "PINHOLE", "width": 1920, "height": 1080, "fx": fx, "fy": fy,
+                                   "cx": cx, "cy": cy, "dist": []}), encoding="utf-8")
+    return out
+
+
+def bench_clip(clip: str, variants: list[str], work: Path) -> list[dict]:
+    data = DATA / clip
+    calib = calibration(data, work / f"{clip}.yaml")
+    t = time.perf_counter()
+    fr = run_frames(FramesConfig(), source=data, intrinsics=calib, out_dir=work / clip / "frames",
+                    mask=data / "undistorted_mask.bmp")
+    frames_s = time.perf_counter() - t
+    reference = load_reference_folder(data)
+    rows = []
+    for v in variants:
+        desc, kw = VARIANTS[v]
+        out = work / clip / f"sfm-{v}"
+        t = time.perf_counter()
+        err = None
+        try:
+            run_sfm(SfmConfig(min_registered_fraction=0.0, **kw), frames_dir=work / clip / "frames", out_dir=out)
+        except Exception as exc:  # a failed variant is a result too
+            err = str(exc)
+        sfm_s = time.perf_counter() - t
+        row = {"clip": clip, "variant": v, "description": desc, "overrides": kw, "source_frames": fr.num_source_frames,
+               "keyframes": len(fr.names), "frames_s": round(frames_s, 1), "sfm_s": round(sfm_s, 1), "error": err}
+        summary_path = out / "sfm.json"
+        if summary_path.is_file():
+            s = json.loads(summary_path.read_text(encoding="utf-8"))
+            cams = json.loads((out / "cameras.json").read_text(encoding="utf-8"))
+            centres = {im["name"]: np.array(im["center"]) for im in cams["images"]}
+            ce = centre_error(centres, reference)
+            row.update({
+                "registered_largest": s["registered"],
+                "registered_in_fragments": s.get("registered_in_fragments", s["registered"]),
+                "model_sizes": s["model_sizes"],
+                "points": s["num_points3D"],
+                "mean_track_length": round(s["mean_track_length"], 2),
+                "reprojection_px": round(s["mean_reprojection_error_px"], 3),
+                "centre_rms_pct": round(ce.get("rms_pct", float("nan")), 2),
+                "centre_median_pct": round(ce.get("median_pct", float("nan")), 2),
+                "centre_max_pct": round(ce.get("max_pct", float("nan")), 2),
+                "timings": {k: round(x, 1) for k, x in s.get("timings", {}).items()},
+            })
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+    return rows
+
+
+def meta() -> dict:
+    import cv2
+    import pycolmap
+
+    try:
+        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        commit = ""
+    return {"commit": commit, "pycolmap": pycolmap.__version__, "opencv": cv2.__version__, "python": platform.python_version(),
+            "machine": platform.machine(), "cpus": os.cpu_count(), "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+            "load_average_1min": os.getloadavg()[0], "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
+def markdown(rows: list[dict], info: dict, command: str) -> str:
+    lines = [
+        "# SfM on real sinus frames, per matching choice",
+        "",
+        f"Command: `{command}`",
+        "",
+        f"Commit {info['commit'][:10]}, pycolmap {info['pycolmap']}, OpenCV {info['opencv']}, {info['cpus']} CPUs "
+        f"(shared machine, 1-min load average {info['load_average_1min']:.1f} at the end: times are indicative, "
+        "compare rows of one run only).",
+        "",
+        "Frames stage with its defaults (640x360 keyframes); `registered` = frames in the largest model; "
+        "`fragments` = frames in all kept models; centre error = camera centres vs the original authors' "
+        "`motion.yaml` after a similarity fit, as % of its path length.",
+        "",
+        "| clip | variant | keyframes | registered | fragments | models | points | track len | reproj px | "
+        "centre rms % | median % | max % | sfm s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['clip']} | {r['variant']} | {r['keyframes']} | {r.get('registered_largest', '-')} | "
+            f"{r.get('registered_in_fragments', '-')} | {r.get('model_sizes', '-')} | {r.get('points', '-')} | "
+            f"{r.get('mean_track_length', '-')} | {r.get('reprojection_px', '-')} | {r.get('centre_rms_pct', '-')} | "
+            f"{r.get('centre_median_pct', '-')} | {r.get('centre_max_pct', '-')} | {r['sfm_s']} |"
+        )
+    lines += ["", "Variants:", ""]
+    seen = set()
+    for r in rows:
+        if r["variant"] not in seen:
+            seen.add(r["variant"])
+            lines.append(f"- `{r['variant']}`: {r['description']} (overrides {r['overrides']})")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "real_sfm")
+    ap.add_argument("--clips", nargs="+", default=["sinus-seq381-part1", "sinus-seq35"])
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--work", type=Path, default=None, help="keep the run folders here (default: a temp folder)")
+    args = ap.parse_args()
+    missing = [c for c in args.clips if not (DATA / c).is_dir()]
+    if missing:
+        print(f"shared data {', '.join(missing)} not found under {DATA}; nothing to measure", file=sys.stderr)
+        return 2
+    from pipeline.log import setup_logging
+
+    setup_logging(0)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = args.work or Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        for clip in args.clips:
+            rows += bench_clip(clip, args.variants, work)
+    info = meta()
+    command = "OMP_NUM_THREADS=2 nice -n 10 .venv/bin/python scripts/bench_real_sfm.py " + " ".join(sys.argv[1:])
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    Path(f"{args.out}.json").write_text(json.dumps({"meta": info, "command": command, "rows": rows}, indent=1) + "\n",
+                                        encoding="utf-8")
+    Path(f"{args.out}.md").write_text(markdown(rows, info, command), encoding="utf-8")
+    print(json.dumps({"meta": info}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

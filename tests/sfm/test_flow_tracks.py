@@ -1,0 +1,87 @@
+"""Optical-flow tracks: shared keypoints across frames, sub-pixel positions, masks, breaks.
+
+The frames are a textured plane seen by a camera that moves: each frame is the texture warped by
+a known homography (translation, zoom, rotation), so every tracked keypoint has a true position.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from pipeline.sfm.flow import track
+
+
+def _texture(h: int, w: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = np.zeros((h, w), np.float32)
+    for s, a in ((3, 0.6), (9, 1.0), (25, 1.5)):  # soft, mucosa-like blobs at several scales
+        n = rng.standard_normal((h // s + 2, w // s + 2)).astype(np.float32)
+        img += a * cv2.resize(n, (w, h), interpolation=cv2.INTER_CUBIC)
+    img = (img - img.min()) / np.ptp(img)
+    return (60 + 120 * img).astype(np.uint8)
+
+
+def _homography(k: int, w: int, h: int) -> np.ndarray:
+    """Frame k of a slow drift + zoom + roll about the image centre."""
+    c = np.array([[1, 0, -w / 2], [0, 1, -h / 2], [0, 0, 1.0]])
+    a = np.deg2rad(0.6 * k)
+    s = 1.0 + 0.012 * k
+    R = np.array([[s * np.cos(a), -s * np.sin(a), 1.7 * k], [s * np.sin(a), s * np.cos(a), 0.9 * k], [0, 0, 1]])
+    return np.linalg.inv(c) @ R @ c
+
+
+def _sequence(n: int, w: int = 240, h: int = 160):
+    base = _texture(2 * h, 2 * w, 3)
+    off = np.array([[1, 0, w / 2], [0, 1, h / 2], [0, 0, 1.0]])  # the frame looks at the middle of the texture
+    frames, Hs = [], []
+    for k in range(n):
+        H = _homography(k, w, h)  # frame 0 pixel -> frame k pixel
+        # frame k pixel p shows texture point off @ inv(H) @ p
+        M = off @ np.linalg.inv(H)
+        frames.append(cv2.warpPerspective(base, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP))
+        Hs.append(H)
+    return frames, Hs
+
+
+def test_tracks_share_keypoints_over_many_frames_at_subpixel_accuracy():
+    frames, Hs = _sequence(8)
+    h, w = frames[0].shape
+    yy, xx = np.mgrid[:h, :w]
+    masks = [np.hypot(xx - w / 2, yy - h / 2) < 0.45 * w for _ in frames]
+    tr = track(frames, masks, grid_px=8, fb_max_px=0.5)
+    assert len(tr.keypoints) == 8 and all(len(k) > 150 for k in tr.keypoints)
+    assert tr.mean_track_length() >= 4.0  # tracks span many frames, not two
+    # a keypoint of frame 0 and its match in frame 5 are the same texture point
+    m = tr.matches(0, 5)
+    assert len(m) > 100
+    p0 = tr.keypoints[0][m[:, 0]].astype(np.float64)
+    p5 = tr.keypoints[5][m[:, 1]].astype(np.float64)
+    truth = cv2.perspectiveTransform(p0.reshape(-1, 1, 2), Hs[5]).reshape(-1, 2)
+    err = np.linalg.norm(p5 - truth, axis=1)
+    assert np.median(err) < 0.3 and np.percentile(err, 95) < 1.0
+    # matches of one pair are one-to-one and the same track ids on both sides
+    assert len(np.unique(m[:, 0])) == len(m) and len(np.unique(m[:, 1])) == len(m)
+    np.testing.assert_array_equal(tr.track_ids[0][m[:, 0]], tr.track_ids[5][m[:, 1]])
+    # every keypoint lies in its frame's mask
+    for k, (pts, mask) in enumerate(zip(tr.keypoints, masks)):
+        x, y = np.round(pts[:, 0]).astype(int), np.round(pts[:, 1]).astype(int)
+        assert mask[y, x].all(), k
+
+
+def test_a_cut_ends_the_tracks_and_masked_pixels_get_no_keypoints():
+    frames, _ = _sequence(4)
+    other = _texture(160, 240, 99)  # a different place: the view jumped
+    frames = frames[:2] + [other]
+    h, w = other.shape
+    masks = [np.ones((h, w), bool) for _ in frames]
+    masks[2][:, : w // 2] = False
+    tr = track(frames, masks, grid_px=8, fb_max_px=0.5)
+    assert tr.survived[0] > 0.8
+    # after the cut few tracks survive the forward-backward check (flow on unrelated images)
+    assert len(tr.matches(1, 2)) < 0.1 * len(tr.keypoints[1])
+    assert (tr.keypoints[2][:, 0] >= w // 2 - 0.5).all()
+    # a flat frame gets no seeded keypoints
+    flat = [np.full((h, w), 128, np.uint8)] * 2
+    tr = track(flat, [np.ones((h, w), bool)] * 2)
+    assert len(tr.keypoints[0]) == 0 and len(tr.matches(0, 1)) == 0
