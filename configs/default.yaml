@@ -100,6 +100,25 @@ phantom:
     noise_sigma: 0.01
     # Display gamma applied to linear intensity.
     gamma: 2.2
+    # Strength of the sharp wet-mucosa highlight lobe (Blinn-Phong on the bump-mapped normal,
+    # white; 0 = none). Computed per pose from the tip light, so highlights move with the light.
+    wet_specular: 0.0
+    # Blinn-Phong exponent of the wet lobe (high: small bright blobs).
+    wet_shininess: 400.0
+    # Shutter open time as a fraction of the frame interval: each pixel is averaged along its image
+    # motion from the previous pose over this fraction (0 = sharp; a post-filter from the true depth).
+    motion_blur: 0.0
+    # Samples along the motion of each pixel for ``motion_blur``.
+    motion_blur_samples: 5
+    # Standard deviation of the Gaussian point-spread function of the optics, px (0 = none).
+    optical_blur_px: 0.0
+    # Edge enhancement of the video processor: unsharp-mask amount in display space (0 = none).
+    sharpen: 0.0
+    # Radius (Gaussian standard deviation) of the unsharp mask, px.
+    sharpen_sigma_px: 1.0
+    # H.264 constant rate factor of ``video.mp4`` (higher = stronger compression; endoscope
+    # recorders typically 20..28).
+    video_crf: 16
   # Mucosa texture.
   texture:
     # Mean albedo of the mucosa (linear RGB, 0..1).
@@ -122,6 +141,14 @@ phantom:
     vessel_width: 0.06
     # Darkening/reddening of the vessels (0..1).
     vessel_strength: 0.45
+    # Fraction of the surface where vessels are faded out by a large-scale mask (0 = vessels
+    # everywhere, 0.7 = sparse vessels on 30 % of the surface).
+    vessel_sparsity: 0.0
+    # Size of the micro-relief of the wet mucosa that breaks the highlights into blobs, mm.
+    bump_scale_mm: 0.8
+    # Slope of the micro-relief (normal tilt in radians per unit noise slope, 0 = smooth); only the
+    # wet highlights see it (the diffuse shading of a smooth mucosa barely shows it).
+    bump_strength: 0.0
   # CT volume.
   ct:
     # Isotropic voxel size, mm.

@@ -1,8 +1,9 @@
 """Rendering benchmark: ``python scripts/bench_phantom.py [--frames 60 --size 320x256 --repeats 3]``.
 
 Prints one JSON line: median wall-clock frames/s and CPU seconds per frame (all threads) of
-:class:`~pipeline.phantom.render.Renderer` on the default procedural airway, after a warm-up,
-with the versions and thread count. On a shared machine the CPU time per frame is the steadier
+:class:`~pipeline.phantom.render.Renderer` on the default procedural airway, for each appearance
+preset (``textured`` and ``realistic``, peers in the same process, motion blur included), after a
+warm-up, with the versions and thread count. On a shared machine the CPU time per frame is the steadier
 figure (a frame costs that much of two dedicated cores at most).
 """
 
@@ -31,24 +32,33 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
-    cfg = PhantomConfig(seed=args.seed)
-    cfg.endoscope.width, cfg.endoscope.height = (int(v) for v in args.size.split("x"))
-    airway = make_airway(cfg.airway, cfg.seed)
-    intr = make_intrinsics(cfg.endoscope)
-    poses = camera_path(airway, cfg.path, args.frames, cfg.seed)
-    r = Renderer(airway, intr, cfg.endoscope, MucosaTexture(cfg.texture, cfg.seed), cfg.seed)
-    r.render(poses[0])  # warm-up
-    fps, cpu = [], []
-    for _ in range(args.repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        for T in poses:
-            r.render(T)
-        fps.append(len(poses) / (time.perf_counter() - t0))
-        cpu.append((time.process_time() - c0) / len(poses))
+    from pipeline.config import from_dict, merge, to_dict
+    from pipeline.phantom.presets import APPEARANCE_PRESETS
+
+    base = PhantomConfig(seed=args.seed)
+    base.endoscope.width, base.endoscope.height = (int(v) for v in args.size.split("x"))
+    airway = make_airway(base.airway, base.seed)
+    intr = make_intrinsics(base.endoscope)
+    poses = camera_path(airway, base.path, args.frames, base.seed)
+    results = {}
+    for name, preset in APPEARANCE_PRESETS.items():
+        cfg = from_dict(PhantomConfig, merge(to_dict(base), preset))
+        r = Renderer(airway, intr, cfg.endoscope, MucosaTexture(cfg.texture, cfg.seed), cfg.seed)
+        r.render(poses[0])  # warm-up
+        fps, cpu = [], []
+        for _ in range(args.repeats):
+            t0, c0 = time.perf_counter(), time.process_time()
+            for i, T in enumerate(poses):
+                r.render(T, poses[i - 1] if i else None)
+            fps.append(len(poses) / (time.perf_counter() - t0))
+            cpu.append((time.process_time() - c0) / len(poses))
+        results[name] = {"fps_median": round(statistics.median(fps), 2), "fps_all": [round(f, 2) for f in fps],
+                         "cpu_s_per_frame_median": round(statistics.median(cpu), 4)}
     print(json.dumps({
         "bench": "phantom_render", "size": args.size, "frames": args.frames, "triangles": int(len(airway.faces)),
-        "fps_median": round(statistics.median(fps), 2), "fps_all": [round(f, 2) for f in fps],
-        "cpu_s_per_frame_median": round(statistics.median(cpu), 4),
+        "appearance": results,
+        "realistic_over_textured_cpu": round(results["realistic"]["cpu_s_per_frame_median"]
+                                             / results["textured"]["cpu_s_per_frame_median"], 2),
         "cpus": os.cpu_count(), "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
         "numpy": np.__version__, "open3d": o3d.__version__, "python": platform.python_version(),
     }))

@@ -34,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fisheye", action="store_true",
                    help="OpenCV fisheye camera (k1..k4) instead of pinhole; widen it with --set phantom.endoscope.fov_deg=140")
     p.add_argument("--bifurcation", action="store_true", help="procedural airway with one bifurcation")
+    p.add_argument("--appearance", choices=["textured", "realistic"], default="textured",
+                   help="appearance preset under --config/--set: 'textured' (rich mucosa, the default) or "
+                        "'realistic' (calibrated to real sinus video: smooth mucosa, wet highlights, blur, compression)")
 
 
 def apply_overrides(args: argparse.Namespace, cfg) -> None:
@@ -54,6 +57,12 @@ def main(args: argparse.Namespace, cfg: "pipeline.config.Config") -> int:
     from pipeline.errors import InputError
     from pipeline.phantom.generate import run
 
+    if getattr(args, "appearance", "textured") != "textured":
+        # the preset sits under the user's --config and --set, so reload with it as the base
+        from pipeline.config import load_config
+        from pipeline.phantom.presets import appearance_preset
+
+        cfg = load_config(args.config, args.overrides, base=appearance_preset(args.appearance))
     pcfg = cfg.phantom
     apply_overrides(args, pcfg)
     if args.frames is not None and args.frames < 1:

@@ -109,6 +109,25 @@ class EndoscopeConfig:
     """Sensor noise standard deviation (0..1 of full scale)."""
     gamma: float = 2.2
     """Display gamma applied to linear intensity."""
+    wet_specular: float = 0.0
+    """Strength of the sharp wet-mucosa highlight lobe (Blinn-Phong on the bump-mapped normal,
+    white; 0 = none). Computed per pose from the tip light, so highlights move with the light."""
+    wet_shininess: float = 400.0
+    """Blinn-Phong exponent of the wet lobe (high: small bright blobs)."""
+    motion_blur: float = 0.0
+    """Shutter open time as a fraction of the frame interval: each pixel is averaged along its image
+    motion from the previous pose over this fraction (0 = sharp; a post-filter from the true depth)."""
+    motion_blur_samples: int = 5
+    """Samples along the motion of each pixel for ``motion_blur``."""
+    optical_blur_px: float = 0.0
+    """Standard deviation of the Gaussian point-spread function of the optics, px (0 = none)."""
+    sharpen: float = 0.0
+    """Edge enhancement of the video processor: unsharp-mask amount in display space (0 = none)."""
+    sharpen_sigma_px: float = 1.0
+    """Radius (Gaussian standard deviation) of the unsharp mask, px."""
+    video_crf: int = 16
+    """H.264 constant rate factor of ``video.mp4`` (higher = stronger compression; endoscope
+    recorders typically 20..28)."""
 
 
 @dataclass
@@ -135,6 +154,14 @@ class TextureConfig:
     """Relative width of the vessel lines (fraction of the noise range)."""
     vessel_strength: float = 0.45
     """Darkening/reddening of the vessels (0..1)."""
+    vessel_sparsity: float = 0.0
+    """Fraction of the surface where vessels are faded out by a large-scale mask (0 = vessels
+    everywhere, 0.7 = sparse vessels on 30 % of the surface)."""
+    bump_scale_mm: float = 0.8
+    """Size of the micro-relief of the wet mucosa that breaks the highlights into blobs, mm."""
+    bump_strength: float = 0.0
+    """Slope of the micro-relief (normal tilt in radians per unit noise slope, 0 = smooth); only the
+    wet highlights see it (the diffuse shading of a smooth mucosa barely shows it)."""
 
 
 @dataclass

@@ -101,12 +101,12 @@ def run(cfg: PhantomConfig, *, out_dir: Path, mesh: list[Path] | None = None, me
     valid = np.zeros((ecfg.frames, h, w), bool)
     exposures = []
     t_render = cpu_render = 0.0
-    writer = _VideoWriter(out_dir / "video.mp4", w, h, ecfg.fps) if cfg.write_video else None
+    writer = _VideoWriter(out_dir / "video.mp4", w, h, ecfg.fps, ecfg.video_crf) if cfg.write_video else None
     try:
         with atomic_dir(out_dir / "frames") as fdir:
             for i, T in enumerate(progress(poses, total=len(poses), desc="rendering phantom")):
                 t0, c0 = time.perf_counter(), time.process_time()
-                fr = renderer.render(T)
+                fr = renderer.render(T, poses[i - 1] if i > 0 else None)
                 t_render += time.perf_counter() - t0
                 cpu_render += time.process_time() - c0
                 depth[i], valid[i] = fr.depth_mm, fr.valid
@@ -188,7 +188,7 @@ class _VideoWriter:
     (right/bottom) in the video only; ``frames/`` and the ground truth keep the exact size.
     """
 
-    def __init__(self, path: Path, width: int, height: int, fps: float):
+    def __init__(self, path: Path, width: int, height: int, fps: float, crf: int = 16):
         import imageio_ffmpeg
 
         self._pad = (height % 2, width % 2)
@@ -196,7 +196,7 @@ class _VideoWriter:
         self._tmp = self._ctx.__enter__()
         self._gen = imageio_ffmpeg.write_frames(
             str(self._tmp), (width + self._pad[1], height + self._pad[0]), fps=fps, codec="libx264", pix_fmt_in="rgb24", pix_fmt_out="yuv420p",
-            quality=None, output_params=["-crf", "16", "-preset", "veryfast"], macro_block_size=1,
+            quality=None, output_params=["-crf", str(int(crf)), "-preset", "veryfast"], macro_block_size=1,
             ffmpeg_log_level="error",
         )
         self._gen.send(None)

@@ -239,7 +239,8 @@ class Renderer:
         hit = np.isfinite(t)
         return {"t": t, "hit": hit, "fid": fid, "uv": uv, "dirs": d, "centre": c}
 
-    def render(self, T_ct_from_camera: np.ndarray) -> Frame:
+    def render(self, T_ct_from_camera: np.ndarray, T_ct_from_previous: np.ndarray | None = None) -> Frame:
+        """Render one frame; ``T_ct_from_previous`` (the previous frame's pose) drives the motion blur."""
         cfg = self.cfg
         h, w = cfg.height, cfg.width
         r = self.cast(T_ct_from_camera)
@@ -258,17 +259,41 @@ class Renderer:
         alb = self.texture.albedo(pts)
         fall = cfg.light_power * 100.0 / (dist**2 + cfg.light_falloff_offset_mm**2)
         spec = cfg.specular * cos**cfg.shininess
+        if cfg.wet_specular > 0:
+            # the wet film follows the micro-relief: only the sharp lobe sees the bumped normal
+            # (the diffuse shading of a smooth mucosa barely shows it)
+            # (only near-facing points can light up: the relief tilts normals by well under 60 deg)
+            near = np.nonzero(cos > 0.5)[0]
+            cos_b = np.abs(np.einsum("ij,ij->i", self.texture.bump_normals(pts[near], nrm[near]), l[near]))
+            spec = spec.copy()
+            spec[near] += cfg.wet_specular * cos_b**cfg.wet_shininess
         lin = alb * (cos * fall)[:, None] + (spec * fall)[:, None] + cfg.ambient * alb
         img = np.zeros((len(t), 3))
         img[hit] = lin
         img *= self.vignette[:, None]
         gain = 1.0
         if cfg.auto_exposure and hit.any():
-            lum = img[hit].max(1)  # the brightest channel (red) should not clip over large areas
+            # exposure from the diffuse image: a highlight does not darken the frame, it saturates
+            lum = (img[hit] - (spec * fall)[:, None] * self.vignette[hit, None]).max(1) if cfg.wet_specular > 0 \
+                else img[hit].max(1)  # the brightest channel (red) should not clip over large areas
             g = cfg.exposure_target / max(np.percentile(lum, 98), 1e-6)
             self._exposure = g if self._exposure is None else math.exp(0.6 * math.log(self._exposure) + 0.4 * math.log(g))
             gain = self._exposure
-        img = np.clip(img * gain, 0.0, 1.0) ** (1.0 / cfg.gamma)
+        full = np.zeros((h * w, 3))
+        full[self.flat] = np.clip(img * gain, 0.0, 1.0)
+        full = full.reshape(h, w, 3)
+        if cfg.motion_blur > 0 and T_ct_from_previous is not None:
+            full = self._motion_blur(full, pts, self.flat[hit], T_ct_from_camera, T_ct_from_previous)
+        if cfg.optical_blur_px > 0:
+            full = cv2.GaussianBlur(full, (0, 0), cfg.optical_blur_px)
+        if cfg.sharpen > 0:
+            # the video processor's edge enhancement (unsharp mask in display space), before the
+            # sensor noise is added so that the noise is not amplified twice
+            disp = full ** (1.0 / cfg.gamma)
+            disp = disp + cfg.sharpen * (disp - cv2.GaussianBlur(disp, (0, 0), cfg.sharpen_sigma_px))
+            img = np.clip(disp.reshape(-1, 3)[self.flat], 0.0, 1.0)
+        else:
+            img = full.reshape(-1, 3)[self.flat] ** (1.0 / cfg.gamma)
         img += self.rng.normal(0.0, cfg.noise_sigma, img.shape)
         out = np.zeros((h * w, 3), np.uint8)
         out[self.flat] = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
@@ -278,3 +303,47 @@ class Renderer:
         valid = np.zeros(h * w, bool)
         valid[self.flat[hit]] = True
         return Frame(out.reshape(h, w, 3), depth.reshape(h, w), valid.reshape(h, w), gain)
+
+    def _motion_blur(self, img: np.ndarray, pts: np.ndarray, flat_hit: np.ndarray, T_now: np.ndarray,
+                     T_prev: np.ndarray) -> np.ndarray:
+        """Average ``img`` (H,W,3 linear) along each pixel's image motion during the shutter time.
+
+        A wall point seen at pixel p now was at pixel p' at the pose ``motion_blur`` of the way back
+        to the previous pose (interpolated linearly in position, spherically in rotation); the pixel
+        integrates the image over the segment p -> p' (approximated by sampling this frame there).
+        """
+        from scipy.spatial.transform import Rotation, Slerp
+
+        cfg = self.cfg
+        h, w = cfg.height, cfg.width
+        a = float(np.clip(cfg.motion_blur, 0.0, 1.0))
+        rots = Rotation.from_matrix(np.stack([T_now[:3, :3], T_prev[:3, :3]]))
+        R_b = Slerp([0.0, 1.0], rots)([a]).as_matrix()[0]
+        c_b = (1 - a) * T_now[:3, 3] + a * T_prev[:3, 3]
+        p_cam = (pts - c_b) @ R_b  # camera coordinates at the start of the shutter
+        ok = p_cam[:, 2] > 1e-3
+        uv_b = np.full((len(pts), 2), np.nan)
+        if self.intr.model == "PINHOLE":  # direct (cv2.projectPoints costs more than the blur)
+            q = p_cam[ok]
+            uv_b[ok] = np.stack([self.intr.fx * q[:, 0] / q[:, 2] + self.intr.cx,
+                                 self.intr.fy * q[:, 1] / q[:, 2] + self.intr.cy], 1)
+        else:
+            uv_b[ok] = project_points(self.intr, p_cam[ok])
+        v0, u0 = np.divmod(flat_hit, w)
+        du = np.zeros((h, w), np.float32)
+        dv = np.zeros((h, w), np.float32)
+        good = np.isfinite(uv_b).all(1)
+        du.flat[flat_hit[good]] = uv_b[good, 0] - u0[good]
+        dv.flat[flat_hit[good]] = uv_b[good, 1] - v0[good]
+        # clamp: a point that flies past the lens would smear across the frame
+        lim = 0.1 * max(h, w)
+        du, dv = np.clip(du, -lim, lim), np.clip(dv, -lim, lim)
+        gu, gv = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        n = max(int(cfg.motion_blur_samples), 2)
+        src = img.astype(np.float32)
+        acc = np.zeros_like(src)
+        for k in range(n):
+            f = k / (n - 1)
+            acc += cv2.remap(src, gu + f * du, gv + f * dv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        out = acc / n
+        return out.astype(np.float64)

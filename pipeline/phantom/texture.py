@@ -40,6 +40,10 @@ class MucosaTexture:
             self.tiles.append(t.astype(np.float32))
         self.rots = Rotation.random(6, random_state=rng).as_matrix()
         self.offsets = rng.uniform(0, _N, size=(6, 3))
+        # layers 6 (vessel mask) and 7 (micro-relief), drawn after the others so that the original
+        # six layers of a seed stay bit-identical
+        self.rots = np.concatenate([self.rots, Rotation.random(2, random_state=rng).as_matrix()])
+        self.offsets = np.concatenate([self.offsets, rng.uniform(0, _N, size=(2, 3))])
 
     def _noise(self, p: np.ndarray, layer: int, scale_mm: float) -> np.ndarray:
         q = (p @ self.rots[layer].T) * (_CELLS / scale_mm) + self.offsets[layer]
@@ -52,8 +56,11 @@ class MucosaTexture:
         p = np.asarray(points_mm, np.float64)
         base = np.asarray(c.base_rgb, np.float64)
         blotch = self._noise(p, 0, c.blotch_scale_mm)
-        detail = self._noise(p, 1, c.detail_scale_mm) + 0.5 * self._noise(p, 2, c.detail_scale_mm * 0.5)
-        speckle = self._noise(p, 3, c.speckle_scale_mm)
+        zero = np.zeros(len(p))
+        # a layer of zero strength is not looked up (each lookup is ~20 % of a frame's texture time)
+        detail = (self._noise(p, 1, c.detail_scale_mm) + 0.5 * self._noise(p, 2, c.detail_scale_mm * 0.5)
+                  if c.detail_strength != 0 else zero)
+        speckle = self._noise(p, 3, c.speckle_scale_mm) if c.speckle_strength != 0 else zero
         vess = self._noise(p, 4, c.vessel_scale_mm)
         vess2 = self._noise(p, 5, c.vessel_scale_mm * 0.45)
         lum = np.exp(c.blotch_strength * np.tanh(blotch) + c.detail_strength * 0.6 * detail
@@ -63,7 +70,32 @@ class MucosaTexture:
         hue = np.tanh(blotch)[:, None] * c.blotch_strength
         rgb = rgb * np.exp(hue * np.array([0.15, -0.35, -0.35])[None, :])
         v = np.exp(-(vess / c.vessel_width) ** 2) + 0.6 * np.exp(-(vess2 / (c.vessel_width * 0.8)) ** 2)
-        v = np.clip(v, 0, 1)[:, None] * c.vessel_strength
+        v = np.clip(v, 0, 1) * c.vessel_strength
+        if c.vessel_sparsity > 0:
+            # vessels only where a large-scale noise exceeds its (1 - sparsity) quantile (~normal noise)
+            from scipy.special import ndtri
+
+            m = self._noise(p, 6, 3.0 * c.vessel_scale_mm)
+            v = v * np.clip((m - ndtri(c.vessel_sparsity)) / 0.5, 0.0, 1.0)
+        v = v[:, None]
         vessel_rgb = np.array([0.35, 0.03, 0.04])
         rgb = rgb * (1 - v) + vessel_rgb[None, :] * v
         return np.clip(rgb, 0.0, 1.0)
+
+    def bump_normals(self, points_mm: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """Unit normals (N,3) perturbed by the gradient of the micro-relief at ``points_mm`` (N,3).
+
+        The relief is ``bump_scale_mm`` x noise; its tangential gradient tilts the normal by about
+        ``bump_strength`` (radians, for unit noise slope). Unchanged when ``bump_strength`` is 0.
+        """
+        c = self.cfg
+        if c.bump_strength <= 0:
+            return normals
+        p = np.asarray(points_mm, np.float64)
+        eps = 0.15 * c.bump_scale_mm
+        f0 = self._noise(p, 7, c.bump_scale_mm)
+        g = np.stack([(self._noise(p + eps * e, 7, c.bump_scale_mm) - f0) / eps for e in np.eye(3)], 1)
+        g *= c.bump_scale_mm / _CELLS  # slope of a unit-variance noise per feature cell
+        g -= normals * np.einsum("ij,ij->i", g, normals)[:, None]
+        n = normals - c.bump_strength * g
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
