@@ -477,6 +477,44 @@ register:
   refine_iterations: 25
   # Fraction of matches (smallest distances) kept by the coarse and refine stages.
   trim_fraction: 0.7
+  # Most interior CT positions tried for the cameras' centroid (the grid coarsens to fit).
+  search_positions: 3000
+  # Cube-map cells per face side of the per-position depth tables (6 n^2 directions).
+  search_cube_cells: 12
+  # Directions tried for the cameras' mean viewing direction (Fibonacci sphere).
+  search_directions: 120
+  # Rolls about the viewing direction tried for each direction.
+  search_rolls: 18
+  # Rays (cloud points spread over the view) scoring every hypothesis on the depth tables.
+  search_rays: 12
+  # Rays of the exact re-scoring of the best ``search_keep`` hypotheses.
+  search_rays_fine: 48
+  # Tolerance of a ray's log scale around the hypothesis' median (0.1 = 10 %).
+  search_log_tolerance: 0.1
+  # Hypotheses kept from the table scoring for the exact ray re-scoring.
+  search_keep: 8000
+  # Hypotheses (best by exact rays) improved by random hill climbing off the grid.
+  search_climb: 2000
+  # Rounds of that hill climbing (one perturbation per hypothesis and round).
+  search_climb_rounds: 6
+  # Hypotheses refined together by a short trimmed ICP and checked for the camera path's free space.
+  search_verify: 300
+  # Iterations of that batched ICP.
+  search_icp_iterations: 8
+  # Cloud points of that batched ICP.
+  search_verify_points: 300
+  # Starts closer than this fraction of the cloud's RMS radius (RMS over the cloud) are one.
+  search_distinct_fraction: 0.05
+  # Distinct starts refined by ICP (the runner-up gives the margin).
+  search_starts: 12
+  # Rotations sampled within the prior's rotation tolerance.
+  prior_rotations: 500
+  # Prior (``--init`` / ``--landmarks``): largest position error of the prior (CT mm).
+  init_tolerance_mm: 15.0
+  # Prior: largest rotation error of the prior (degrees).
+  init_tolerance_deg: 30.0
+  # Prior: largest scale factor between the prior and the truth (>= 1).
+  init_tolerance_scale: 2.0
   # Cloud points of the fine stage before the full-resolution iterations (0 = all).
   fine_points: 20000
   # Full-resolution iterations after the fine stage converged on its subsample.
@@ -500,6 +538,38 @@ register:
   # A result whose trimmed residual is not at least this fraction better than the best
   # distinct alternative fails (ambiguous fit, e.g. a featureless tube).
   min_margin: 0.1
+  # Observability: a result whose normalised 7x7 point-to-plane information matrix has a
+  # smallest/largest eigenvalue ratio below this is flagged (e.g. a view that slides along a
+  # straight lumen).
+  min_eig_ratio: 0.005
+  # Allowance (CT mm) for smooth deformation the cloud cannot show (tissue motion, MVS bias),
+  # added in quadrature to the cloud's own noise for the expected residual.
+  assess_deformation_mm: 0.3
+  # Inliers lie within this many expected residuals of the CT.
+  assess_inlier_sigmas: 3.0
+  # A result whose inlier RMS exceeds this multiple of the expected residual fails.
+  assess_max_rms_ratio: 1.5
+  # With camera centres: a result where fewer inliers are visible from a camera (no CT wall in
+  # between) fails.
+  assess_min_visible_fraction: 0.9
+  # Inliers tested for visibility (evenly spread).
+  assess_visibility_points: 1500
+  # An alternative pose farther than this (RMS over the cloud, CT mm) is distinct: its fit
+  # gives the margin.
+  assess_distinct_mm: 1.0
+  # With camera centres: the best pose's fit score (residual kernel x visible fraction) must
+  # beat the best distinct alternative (polished by the same refinement) by this fraction.
+  assess_min_margin: 0.05
+  # Best distinct alternatives polished by the refinement before the margin is taken.
+  assess_polish_alternatives: 3
+  # With camera centres: the refinement keeps the scale within this factor of its start's.
+  refine_scale_range: 1.25
+  # Correlation length (mm) assumed for that smooth deformation (how many independent
+  # patches of it a view averages).
+  assess_deformation_correlation_mm: 10.0
+  # A result whose predicted error (deformation allowance along the weakest direction of the
+  # fit) exceeds this fails as weakly observable.
+  assess_max_predicted_error_mm: 0.8
 # Stage 6: error maps and report.
 report:
   # Distances are capped at this value (mm) in coverage maps and colour scales.

@@ -1,193 +1,239 @@
 #!/usr/bin/env python
-"""Benchmark of the registration: success rate, failure flag and time under random similarities.
+"""Benchmark of the registration on endoscope views (issue 14), peers in the same run.
 
-Clouds are what a camera moving along the airway sees: a connected stretch covering 30-60 % of
-the wall (ray hits from poses along the path), 0.1 mm noise, 20 % outliers, then a random
-similarity (scale log-uniform 0.1..10, uniform rotation, translation up to 50 mm). A trial
-succeeds when every ground-truth surface point lands within 0.25 mm of its true position.
-Open3D's ``registration_icp`` with scaling runs on the same clouds from two starts (identity;
-centroid + RMS-radius scale pre-alignment).
+Views come from ``tests/fixtures/endoscope_views.py``: the surface seen from a camera path
+inside the lumen (4 stops 3 mm apart, 100 deg cone, depth <= 40 mm), 0.1 mm noise, a smooth
+0.3 mm deformation along the normals, 15 % outliers, a random similarity (scale 0.1-10, any
+rotation). Targets: ``airway`` (real PD01 pharynx + larynx + trachea), ``nasal`` (PD01 vest +
+olf + resp2, open and incomplete), ``phantom`` (the procedural airway of pipeline.phantom).
 
-    python scripts/bench_register.py --trials 100                 # phantom, 100k pts, 300k tris
-    python scripts/bench_register.py --anatomy airway --trials 100  # real upper airway (PD01)
+Methods on the same views:
+* ``auto``: ``register_points`` with the camera centres (automatic);
+* ``prior``: the same with a prior drawn within 15 mm, 30 deg, x2 of the truth;
+* ``bare``: no camera centres (optional, ``--bare``);
+* ``o3d_fpfh``: Open3D FPFH + RANSAC + point-to-plane ICP, given the true scale;
+* ``o3d_icp``: Open3D similarity point-to-point ICP from the centroid (scale from RMS radii).
+TEASER++ is not run (``cmeel-teaser-plusplus`` was not installed in this environment).
 
-Prints a table and one JSON line (versions, commit, settings, results). Timings are wall-clock
-and process CPU seconds with ``--threads`` query threads (default 2); on a shared machine the
-wall-clock figures are inflated by other load.
+Error = RMS over the view's true surface points of |T_est x - T_true x| (and at the camera
+centres); success = error <= 0.5 mm. A false success is ``success=True`` with error > 0.5 mm.
+
+    OMP_NUM_THREADS=2 nice -n 10 python scripts/bench_register.py --views 12 --targets airway nasal \
+        --json benchmarks/register.json
+
+Prints a table and one JSON line (versions, commit, settings, per-bin results, per-view rows).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # the view generator lives in tests/fixtures (not in the package)
+
+OK_MM = 0.5
 
 
-def _parse() -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--trials", type=int, default=100)
-    p.add_argument("--anatomy", choices=["phantom", "airway", "tube"], default="phantom",
-                   help="phantom: procedural bifurcating airway (pipeline.phantom); airway: the real "
-                        "PD01 pharynx+larynx+trachea; tube: this package's own bent bifurcating tube")
-    p.add_argument("--points", type=int, default=100_000)
-    p.add_argument("--triangles", type=int, default=300_000, help="mesh size of the procedural anatomies")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--open3d-trials", type=int, default=None,
-                   help="run the Open3D baseline on the first N trials only (default: all; 0 = none)")
-    p.add_argument("--json", type=Path, default=None, help="also write the results (with per-trial rows) here")
-    return p.parse_args()
+def _mesh(name: str):
+    from pipeline.spatial.meshes import load_upper_airway_mm
+
+    data = REPO / ".." / "shared" / "data"
+    if name == "airway":
+        return load_upper_airway_mm(data)
+    if name == "nasal":
+        return load_upper_airway_mm(data, ("vest", "olf", "resp2"))
+    from pipeline.phantom.anatomy import make_airway
+    from pipeline.phantom.config import AirwayConfig
+
+    a = make_airway(AirwayConfig(), 0)
+    return a.vertices_mm, a.faces
+
+
+def _prior(view, rng):
+    from pipeline.register import solvers as sv
+    from tests.fixtures.endoscope_views import random_rotation
+
+    T = view.T_ct_from_cloud
+    s = float(np.cbrt(np.linalg.det(T[:3, :3])))
+    R = T[:3, :3] / s
+    ax = random_rotation(rng)[:, 0]
+    dR = sv.rodrigues(ax * np.deg2rad(rng.uniform(0, 30)))
+    f = float(np.exp(rng.uniform(-np.log(2), np.log(2))))
+    c = view.cameras_cloud.mean(axis=0)
+    u = rng.normal(size=3)
+    x = sv.apply(T, c[None])[0] + u / np.linalg.norm(u) * rng.uniform(0, 15)
+    Rp = dR @ R
+    Tp = sv.make_similarity(s * f, Rp, x - s * f * Rp @ c)
+    return Tp
+
+
+def _o3d_fpfh(view, s_true):
+    from pipeline._o3d import o3d
+
+    V = view._V
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(view.points * (1.0 / s_true)))
+    tgt = view._o3d_target
+    vox = 1.0
+    s_d = src.voxel_down_sample(vox)
+    for pc in (s_d,):
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * vox, max_nn=30))
+    f_s = o3d.pipelines.registration.compute_fpfh_feature(s_d, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * vox, max_nn=100))
+    res = o3d.pipelines.registration.registration_ransac_based_on_feature_matching(
+        s_d, view._o3d_target_down, f_s, view._o3d_target_fpfh, True, 1.5 * vox,
+        o3d.pipelines.registration.TransformationEstimationPointToPoint(False), 3,
+        [o3d.pipelines.registration.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+         o3d.pipelines.registration.CorrespondenceCheckerBasedOnDistance(1.5 * vox)],
+        o3d.pipelines.registration.RANSACConvergenceCriteria(100000, 0.999))
+    icp = o3d.pipelines.registration.registration_icp(
+        src, tgt, 1.0, res.transformation, o3d.pipelines.registration.TransformationEstimationPointToPlane())
+    S = np.diag([1 / s_true, 1 / s_true, 1 / s_true, 1.0])
+    return np.asarray(icp.transformation) @ S
+
+
+def _o3d_icp(view):
+    from pipeline._o3d import o3d
+
+    P = view.points
+    c = P.mean(axis=0)
+    tgt_pts = np.asarray(view._o3d_target.points)
+    r_c = np.sqrt(np.mean(np.sum((P - c) ** 2, axis=1)))
+    # the view's centroid is unknown to a peer without cameras: start at the CT mesh's centroid
+    ct_c = tgt_pts.mean(axis=0)
+    r_t = 20.0  # a typical view radius (mm); the peer needs some scale
+    T0 = np.eye(4)
+    T0[:3, :3] *= r_t / r_c
+    T0[:3, 3] = ct_c - (r_t / r_c) * c
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    icp = o3d.pipelines.registration.registration_icp(
+        src, view._o3d_target, 5.0, T0, o3d.pipelines.registration.TransformationEstimationPointToPoint(True),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=100))
+    return np.asarray(icp.transformation)
+
+
+def _bins(rows, method):
+    out = {}
+    keys = [("<300", lambda r: r["area_bin"] == "<300"), ("300-1000", lambda r: r["area_bin"] == "300-1000"),
+            (">1000", lambda r: r["area_bin"] == ">1000"), ("observable", lambda r: r["observable"]),
+            ("unobservable", lambda r: not r["observable"]), ("all", lambda r: True)]
+    for name, sel in keys:
+        rs = [r[method] for r in rows if sel(r) and method in r]
+        if not rs:
+            continue
+        out[name] = {
+            "n": len(rs),
+            "within_0.5mm": float(np.mean([x["err_mm"] <= OK_MM for x in rs])),
+            "success_flag_and_within": float(np.mean([x["success"] and x["err_mm"] <= OK_MM for x in rs])),
+            "false_success": int(sum(x["success"] and x["err_mm"] > OK_MM for x in rs)),
+            "median_s": float(np.median([x["time_s"] for x in rs])),
+            "max_s": float(np.max([x["time_s"] for x in rs])),
+        }
+    return out
 
 
 def main() -> int:
-    args = _parse()
-    os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))  # Open3D's ICP threads
-    sys.path.insert(0, str(REPO))
-    import numpy as np
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--views", type=int, default=10, help="views per target")
+    p.add_argument("--targets", nargs="+", default=["airway", "nasal"], choices=["airway", "nasal", "phantom"])
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-prior", action="store_true")
+    p.add_argument("--bare", action="store_true", help="also run without camera centres")
+    p.add_argument("--no-peers", action="store_true")
+    p.add_argument("--json", type=Path, default=None)
+    args = p.parse_args()
 
     from pipeline._o3d import o3d
-    from pipeline.register import solvers as sv
-    from pipeline.register import synthetic as syn
     from pipeline.register.api import register_points
     from pipeline.register.config import RegisterConfig
+    from pipeline.register.freespace import FreeSpace
     from pipeline.register.matching import Target
-    from pipeline.register.tree import build_tree
+    from pipeline.register.search import Prior
+    from tests.fixtures.endoscope_views import ViewMaker, registration_errors_mm
 
-    t0 = time.perf_counter()
-    if args.anatomy == "phantom":
-        from pipeline.phantom.anatomy import make_airway
-        from pipeline.phantom.config import AirwayConfig
-
-        a = make_airway(AirwayConfig(bifurcation=True, target_triangles=args.triangles), args.seed)
-        tube = syn.Tube(a.vertices_mm, a.faces, a.centerline_mm)
-    elif args.anatomy == "tube":
-        tube = syn.bent_bifurcating_airway(args.triangles, seed=args.seed)
-    else:
-        from pipeline.ct.clean import clean_mesh
-        from pipeline.ct.mesh_io import load_ct_mesh
-
-        base = REPO / ".." / "shared" / "data" / "upper-airway-pd01"
-        parts = [load_ct_mesh(base / f"{n}.stl.gz", "cm") for n in ("pharynx", "larynx", "trachea")]
-        V = np.vstack([p[0] for p in parts])
-        off = np.cumsum([0] + [len(p[0]) for p in parts[:-1]])
-        F = np.vstack([p[1] + o for p, o in zip(parts, off)])
-        V, F, _ = clean_mesh(V, F, name="upper airway")
-        tube = syn.Tube(V, F, syn.centreline_of_tube(V))
-    t_mesh = time.perf_counter() - t0
-    tree = build_tree(tube.vertices, tube.faces)
-    target = Target.from_mesh(tube.vertices, tube.faces, tree)
     cfg = RegisterConfig(threads=args.threads)
+    results, all_rows = {}, []
+    for name in args.targets:
+        V, F = _mesh(name)
+        t0 = time.perf_counter()
+        target = Target.from_mesh(V, F)
+        space = FreeSpace(V, F)
+        space.lumen_table(target.tree, n=cfg.search_cube_cells, max_positions=cfg.search_positions)
+        t_prep = time.perf_counter() - t0
+        maker = ViewMaker(V, F)
+        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F))
+        tgt = mesh.sample_points_uniformly(200_000)
+        tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.0, max_nn=30))
+        tgt_d = tgt.voxel_down_sample(1.0)
+        tgt_d.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.0, max_nn=30))
+        tgt_f = o3d.pipelines.registration.compute_fpfh_feature(tgt_d, o3d.geometry.KDTreeSearchParamHybrid(radius=5.0, max_nn=100))
+        rng = np.random.default_rng(args.seed)
+        rows = []
+        for i in range(args.views):
+            v = maker.make(rng)
+            v._V, v._o3d_target, v._o3d_target_down, v._o3d_target_fpfh = V, tgt, tgt_d, tgt_f
+            s_true = float(np.cbrt(np.linalg.det(v.T_cloud_from_ct[:3, :3])))
+            row = {"target": name, "view": i, "area_mm2": v.area_mm2, "area_bin": v.area_bin, "eig_ratio": v.eig_ratio,
+                   "observable": v.observable, "n_points": int(len(v.points))}
 
-    # Open3D target: 200k area-uniform samples of the mesh (point-to-point ICP with scaling)
-    tgt_pts = Target.from_mesh(tube.vertices, tube.faces, tree, n_samples=200_000, seed=args.seed + 1).samples
-    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt_pts))
-    tgt_centre = tgt_pts.mean(axis=0)
-    tgt_rms = float(np.sqrt(np.mean(np.sum((tgt_pts - tgt_centre) ** 2, axis=1))))
-    est = o3d.pipelines.registration.TransformationEstimationPointToPoint(with_scaling=True)
-    crit = o3d.pipelines.registration.ICPConvergenceCriteria()  # Open3D's defaults (30 iterations)
-    n_o3d = args.trials if args.open3d_trials is None else args.open3d_trials
+            def run(key, fn):
+                t = time.perf_counter()
+                out = fn()
+                dt = time.perf_counter() - t
+                if isinstance(out, np.ndarray):
+                    T, succ, conf, why, tim = out, False, 0.0, "", {}
+                else:
+                    T, succ, conf, why, tim = out.T_ct_from_cloud, out.success, out.confidence, out.failure_reason, out.timings
+                e, ec = registration_errors_mm(T, v)
+                row[key] = {"err_mm": e, "cam_err_mm": ec, "success": bool(succ), "confidence": conf, "time_s": dt,
+                            "failure_reason": why, "timings": {k: round(x, 3) for k, x in tim.items()}}
 
-    rows = []
-    for trial in range(args.trials):
-        rng = np.random.default_rng(args.seed * 100_000 + trial)
-        frac = float(rng.uniform(0.3, 0.6))
-        cloud, truth, _ = syn.camera_visible_cloud(tube, area_fraction=frac, n_points=args.points, noise_mm=0.1,
-                                                   outlier_fraction=0.2, rng=rng)
-        A = syn.random_similarity(rng)
-        c = sv.apply(A, cloud)
-        truth_cloud = sv.apply(A, truth)
-
-        def err(T):
-            return float(np.max(np.linalg.norm(sv.apply(T, truth_cloud) - truth, axis=1)))
-
-        w0, c0 = time.perf_counter(), time.process_time()
-        reg = register_points(c, tree, tube.vertices, tube.faces, cfg, target=target)
-        row = {
-            "trial": trial, "area_fraction": frac, "true_scale": float(np.cbrt(np.linalg.det(sv.invert_similarity(A)[:3, :3]))),
-            "ours": {"max_err_mm": err(reg.T_ct_from_cloud), "success_flag": reg.success, "confidence": reg.confidence,
-                     "wall_s": time.perf_counter() - w0, "cpu_s": time.process_time() - c0,
-                     "fine_s": reg.timings["fine"], "fine_cpu_s": reg.timings["fine_cpu"], "failure_reason": reg.failure_reason, "scale": reg.scale,
-                     "rms_mm": reg.rms_mm, "inlier_fraction": reg.inlier_fraction},
-        }
-        if trial < n_o3d:
-            src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(c))
-            cen = c.mean(axis=0)
-            s0 = tgt_rms / float(np.sqrt(np.mean(np.sum((c - cen) ** 2, axis=1))))
-            inits = {"identity": np.eye(4), "centroid_scale": sv.make_similarity(s0, np.eye(3), tgt_centre - s0 * cen)}
-            for name, T0 in inits.items():
-                w0 = time.perf_counter()
-                r = o3d.pipelines.registration.registration_icp(src, tgt, 5.0, T0, est, crit)
-                T = np.asarray(r.transformation)
-                try:
-                    e = err(T) if np.linalg.det(T[:3, :3]) > 0 else float("inf")
-                except ValueError:
-                    e = float("inf")
-                row[f"open3d_{name}"] = {"max_err_mm": e, "fitness": float(r.fitness), "wall_s": time.perf_counter() - w0}
-        rows.append(row)
-        o = row["ours"]
-        print(f"trial {trial:3d} frac {frac:.2f} s {row['true_scale']:7.3f}  ours err {o['max_err_mm']:8.3f} mm "
-              f"flag {'ok  ' if o['success_flag'] else 'FAIL'} {o['wall_s']:5.2f} s (fine {o['fine_s']:.2f} s)"
-              + "".join(f"  o3d-{k[7:]} err {row[k]['max_err_mm']:.3g} fit {row[k]['fitness']:.2f}" for k in row if k.startswith("open3d_")),
-              flush=True)
-
-    def summary(key):
-        sel = [r for r in rows if key in r]
-        e = np.array([r[key]["max_err_mm"] for r in sel])
-        wall = np.array([r[key]["wall_s"] for r in sel])
-        out = {"trials": len(sel), "success_rate": float(np.mean(e <= 0.25)), "wall_median_s": float(np.median(wall)),
-               "wall_p95_s": float(np.percentile(wall, 95)), "wall_max_s": float(wall.max())}
-        if key == "ours":
-            flag = np.array([r[key]["success_flag"] for r in rows])
-            out.update(
-                flagged_failures=int(np.sum(~flag & (e > 0.25))), failures=int(np.sum(e > 0.25)),
-                unflagged_failures=int(np.sum(flag & (e > 0.25))), false_alarms=int(np.sum(~flag & (e <= 0.25))),
-                cpu_median_s=float(np.median([r[key]["cpu_s"] for r in rows])),
-                fine_median_s=float(np.median([r[key]["fine_s"] for r in rows])),
-                fine_max_s=float(np.max([r[key]["fine_s"] for r in rows])),
-                fine_cpu_median_s=float(np.median([r[key]["fine_cpu_s"] for r in rows])),
-                fine_cpu_max_s=float(np.max([r[key]["fine_cpu_s"] for r in rows])),
-                cpu_max_s=float(np.max([r[key]["cpu_s"] for r in rows])),
-            )
-        else:
-            out["fitness_median"] = float(np.median([r[key]["fitness"] for r in sel]))
-            out["fitness_1_but_failed"] = int(sum(r[key]["fitness"] > 0.99 and r[key]["max_err_mm"] > 0.25 for r in sel))
-        return out
-
-    keys = ["ours"] + sorted({k for r in rows for k in r if k.startswith("open3d_")})
-    results = {k: summary(k) for k in keys}
-    print()
-    print(f"{args.anatomy}: {len(tube.faces)} triangles, {args.points} points, {args.trials} trials, {args.threads} threads "
-          f"(mesh built in {t_mesh:.1f} s)")
-    print(f"{'method':34s} {'trials':>6s} {'success':>8s} {'median s':>9s} {'p95 s':>7s} {'max s':>7s}  notes")
-    for k in keys:
-        r = results[k]
-        note = (f"failures {r['failures']}, flagged {r['flagged_failures']}, unflagged {r['unflagged_failures']}, "
-                f"false alarms {r['false_alarms']}; fine stage median {r['fine_median_s']:.2f} s max {r['fine_max_s']:.2f} s; "
-                f"fine CPU median {r['fine_cpu_median_s']:.2f} s max {r['fine_cpu_max_s']:.2f} s; "
-                f"CPU median {r['cpu_median_s']:.2f} s max {r['cpu_max_s']:.2f} s") if k == "ours" else \
-            f"fitness median {r['fitness_median']:.2f}; fitness ~1 on a failed result: {r['fitness_1_but_failed']}"
-        name = "endorecon (auto init)" if k == "ours" else f"Open3D ICP+scale ({k[7:]})"
-        print(f"{name:34s} {r['trials']:6d} {100 * r['success_rate']:7.0f}% {r['wall_median_s']:9.2f} {r['wall_p95_s']:7.2f} {r['wall_max_s']:7.2f}  {note}")
+            run("auto", lambda: register_points(v.points, target.tree, V, F, cfg, target=target, cameras=v.cameras_cloud, space=space))
+            if not args.no_prior:
+                pr = Prior(_prior(v, rng), cfg.init_tolerance_mm, cfg.init_tolerance_deg, cfg.init_tolerance_scale)
+                run("prior", lambda: register_points(v.points, target.tree, V, F, cfg, target=target, cameras=v.cameras_cloud,
+                                                     space=space, prior=pr))
+            if args.bare:
+                run("bare", lambda: register_points(v.points, target.tree, V, F, cfg, target=target))
+            if not args.no_peers:
+                run("o3d_fpfh", lambda: _o3d_fpfh(v, s_true))
+                run("o3d_icp", lambda: _o3d_icp(v))
+            rows.append(row)
+            a = row["auto"]
+            print(f"{name} {i:3d} area {v.area_mm2:6.0f} eig {v.eig_ratio:.4f} obs {int(v.observable)} | auto err {a['err_mm']:7.2f} "
+                  f"succ {int(a['success'])} {a['time_s']:5.1f}s" + (f" | prior err {row['prior']['err_mm']:7.2f} succ "
+                  f"{int(row['prior']['success'])} {row['prior']['time_s']:4.1f}s" if "prior" in row else "")
+                  + (f" | fpfh {row['o3d_fpfh']['err_mm']:7.2f} icp {row['o3d_icp']['err_mm']:7.2f}" if "o3d_fpfh" in row else ""),
+                  flush=True)
+        methods = [m for m in ("auto", "prior", "bare", "o3d_fpfh", "o3d_icp") if rows and m in rows[0]]
+        results[name] = {"prep_s": t_prep, "views": len(rows), **{m: _bins(rows, m) for m in methods}}
+        all_rows += rows
+    # calibration: success rate (within 0.5 mm) per confidence bin of the flagged successes
+    calib = {}
+    for m in ("auto", "prior"):
+        xs = [r[m] for r in all_rows if m in r and r[m]["success"]]
+        for lo, hi in ((0.0, 0.25), (0.25, 0.5), (0.5, 0.75), (0.75, 1.01)):
+            b = [x for x in xs if lo <= x["confidence"] < hi]
+            if b:
+                calib[f"{m} {lo:.2f}-{min(hi, 1):.2f}"] = {"n": len(b), "within_0.5mm": float(np.mean([x["err_mm"] <= OK_MM for x in b]))}
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
     except OSError:
         commit = ""
-    record = {
-        "bench": "register", "anatomy": args.anatomy, "trials": args.trials, "points": args.points,
-        "triangles": int(len(tube.faces)), "threads": args.threads, "seed": args.seed, "commit": commit,
-        "python": platform.python_version(), "numpy": np.__version__, "open3d": o3d.__version__,
-        "cpu_count": os.cpu_count(), "load_avg": os.getloadavg(), "results": results,
-    }
-    print(json.dumps(record))
+    out = {"bench": "register_views", "commit": commit, "python": platform.python_version(), "numpy": np.__version__,
+           "open3d": o3d.__version__, "threads": args.threads, "views_per_target": args.views, "seed": args.seed,
+           "teaser": "not run: cmeel-teaser-plusplus not installed in this environment",
+           "results": results, "confidence_calibration": calib}
+    print(json.dumps(out))
     if args.json:
-        args.json.write_text(json.dumps({**record, "rows": rows}, indent=1))
+        args.json.write_text(json.dumps({**out, "rows": all_rows}, indent=1), encoding="utf-8")
     return 0
 
 

@@ -17,7 +17,10 @@ from pipeline.register import init as ini
 from pipeline.register import matching as mt
 from pipeline.register import solvers as sv
 from pipeline.register.config import RegisterConfig
+from pipeline.register.assess import assess_pose, cloud_noise, fit_terms
+from pipeline.register.freespace import FreeSpace
 from pipeline.register.icp import IcpOptions, run_icp
+from pipeline.register.search import Prior, bare_search, camera_search
 
 log = get_logger(__name__)
 
@@ -59,7 +62,19 @@ class Registration:
     relative_rms: float = float("nan")
     """``rms_mm`` divided by the RMS radius of the aligned inliers."""
     margin: float = 1.0
-    """Relative trimmed-residual margin to the runner-up (1 = no distinct runner-up)."""
+    """Relative margin to the best distinct alternative (1 = none): fit score (inlier x visible
+    fraction) with camera centres, trimmed residual without."""
+    eig_ratio: float = float("nan")
+    """Observability: smallest/largest eigenvalue of the normalised 7x7 point-to-plane
+    information matrix at the result (< ``min_eig_ratio``: flagged unobservable)."""
+    expected_rms_mm: float = float("nan")
+    """RMS the inliers should have given the cloud's own noise and the deformation allowance."""
+    visible_fraction: float = float("nan")
+    """Fraction of the inliers a camera sees without a CT wall in between (NaN without cameras)."""
+    search: str = "bare"
+    """'cameras', 'cameras+prior', 'bare' (no camera centres) or 'bare+init'."""
+    predicted_error_mm: float = float("nan")
+    """Error (mm) the deformation allowance could cause along the fit's weakest direction."""
 
     def to_json(self) -> dict:
         """JSON-ready dict (the ``registration.json`` fields)."""
@@ -77,6 +92,11 @@ class Registration:
             "failure_reason": self.failure_reason,
             "relative_rms": self.relative_rms,
             "margin": self.margin,
+            "eig_ratio": self.eig_ratio,
+            "expected_rms_mm": self.expected_rms_mm,
+            "visible_fraction": self.visible_fraction,
+            "search": self.search,
+            "predicted_error_mm": self.predicted_error_mm,
             "candidates": self.candidates,
             "history": self.history,
             "timings": self.timings,
@@ -126,6 +146,9 @@ def register_points(
     *,
     T_init: np.ndarray | None = None,
     target: mt.Target | None = None,
+    cameras: np.ndarray | None = None,
+    prior: "Prior | None" = None,
+    space: "FreeSpace | None" = None,
 ) -> Registration:
     """Similarity registration of a point cloud to a triangle mesh.
 
@@ -135,8 +158,13 @@ def register_points(
         vertices: (V,3) CT mesh vertices in mm.
         faces: (F,3) triangles.
         cfg: options (defaults when None).
-        T_init: optional 4x4 initial ``T_ct_from_cloud``; skips the automatic search.
+        T_init: optional 4x4 initial ``T_ct_from_cloud``. With camera centres it is a prior
+            (the search restricted to ``cfg.init_tolerance_*`` around it); without, a local ICP start.
         target: a prepared :class:`~pipeline.register.matching.Target` to reuse across calls.
+        cameras: (K,3) camera centres in the cloud's frame (SfM): enables the camera search
+            and the free-space checks (:mod:`pipeline.register.search`, :mod:`~.assess`).
+        prior: a :class:`~pipeline.register.search.Prior` (overrides ``T_init``).
+        space: a prepared :class:`~pipeline.register.freespace.FreeSpace` of the mesh.
 
     Returns:
         :class:`Registration`; ``success`` is False (with ``failure_reason``) when the result
@@ -160,6 +188,15 @@ def register_points(
     rng = np.random.default_rng(cfg.seed)
     if target is None:
         target = mt.Target.from_mesh(vertices, faces, tree, seed=cfg.seed)
+    if cameras is not None:
+        C = np.asarray(cameras, dtype=np.float64).reshape(-1, 3)
+        C = C[np.all(np.isfinite(C), axis=1)]
+        if len(C) == 0:
+            raise ValueError("cameras must hold at least one finite (3,) centre")
+        if prior is None and T_init is not None:
+            prior = Prior(np.asarray(T_init, np.float64), cfg.init_tolerance_mm, cfg.init_tolerance_deg, cfg.init_tolerance_scale)
+        return _register_with_cameras(P, C, target, vertices, faces, cfg, prior=prior, space=space,
+                                      threads=threads, rng=rng, t_start=t_start)
     timings: dict[str, float] = {}
     history: list[dict] = []
     centre = P.mean(axis=0)
@@ -310,6 +347,11 @@ def register_points(
         failures.append(f"scale {scale:.3g} outside [{cfg.min_scale}, {cfg.max_scale}]")
     if margin < cfg.min_margin:
         failures.append(f"ambiguous: a distinct alternative fits within {margin:.0%} of the best")
+    # checks of the honest verdict that a bare cloud allows (no free space without cameras)
+    verdict = assess_pose(P if len(P) <= 20000 else P[idx_f], T, target, cfg, threads=threads)
+    for msg in verdict.failure_reason.split("; "):
+        if msg.startswith(("unobservable", "inlier RMS", "only ")):
+            failures.append(msg)
     success = not failures
     reg = Registration(
         T_ct_from_cloud=T,
@@ -328,6 +370,112 @@ def register_points(
         candidates=n_candidates,
         relative_rms=float(rel_rms),
         margin=margin,
+        eig_ratio=verdict.eig_ratio,
+        expected_rms_mm=verdict.expected_rms_mm,
     )
     log.debug("registration: %s", {k: v for k, v in reg.to_json().items() if k != "history"})
+    return reg
+
+
+def _refine_options(cfg: RegisterConfig, threads: int | None) -> IcpOptions:
+    return IcpOptions(
+        iterations=cfg.refine_iterations, metric=cfg.method, weighting="trim", trim_fraction=cfg.trim_fraction,
+        with_scale=cfg.estimate_scale, threads=threads, rotation_tol_deg=cfg.rotation_tol_deg * 10,
+        translation_tol=cfg.translation_tol * 10, stage="refine",
+    )
+
+
+def refine_pose(P: np.ndarray, target: mt.Target, T_start: np.ndarray, cfg: RegisterConfig, *,
+                threads: int | None, rng: np.random.Generator) -> tuple[np.ndarray, bool, str, int, list[dict], dict]:
+    """The refinement (search / refine / assess): robust point-to-plane similarity ICP on a
+    subsample from ``T_start``, then a few full-resolution iterations.
+
+    Returns ``(T, converged, reason, iterations, history, timings)``.
+    """
+    t0, c0 = time.perf_counter(), time.process_time()
+    fine_opts = _fine_options(cfg, T_start, threads)
+    idx_f = _subsample(len(P), cfg.fine_points, rng)
+    fine = run_icp(P[idx_f], target, T_start, fine_opts)
+    history = list(fine.history)
+    iterations, converged, reason = fine.iterations, fine.converged, fine.reason
+    if len(idx_f) < len(P) and cfg.full_iterations > 0:
+        hints = np.full(len(P), -1, dtype=np.int64)
+        hints[idx_f] = fine.matches.faces
+        full_opts = IcpOptions(**{**fine_opts.__dict__, "iterations": cfg.full_iterations, "stage": "full"})
+        full = run_icp(P, target, fine.T, full_opts, hints=hints)
+        history += full.history
+        iterations += full.iterations
+        if full.converged or full.iterations == cfg.full_iterations:
+            converged = converged and full.reason in ("converged", "max_iterations")
+        else:
+            converged, reason = False, full.reason
+        fine = full
+    return fine.T, converged, reason, iterations, history, {"fine": time.perf_counter() - t0, "fine_cpu": time.process_time() - c0}
+
+
+def _register_with_cameras(P, C, target, vertices, faces, cfg: RegisterConfig, *, prior, space, threads, rng,
+                           t_start) -> Registration:
+    """Search with the camera centres, refine the distinct starts, assess the best against them."""
+    timings: dict[str, float] = {}
+    if space is None:
+        space = getattr(target, "_free_space", None) or FreeSpace(vertices, faces)
+        target._free_space = space  # built once per mesh (the lumen table is cached on it)
+    t0 = time.perf_counter()
+    res = camera_search(P, C, target, space, cfg, prior=prior, threads=threads, seed=cfg.seed)
+    timings["search"] = time.perf_counter() - t0
+    timings.update({f"search_{k}": v for k, v in res.timings.items()})
+    starts = [h.T_ct_from_cloud for h in res.hypotheses]
+    if not starts:  # no hypothesis put the cameras in the lumen: the bare search still gives a pose
+        starts = [h.T_ct_from_cloud for h in bare_search(P, target, cfg, prior=prior, threads=threads, seed=cfg.seed).hypotheses]
+    # refine every distinct start a little, rank by the assessment's fit score
+    t0 = time.perf_counter()
+    noise = cloud_noise(P, seed=cfg.seed)
+    idx_ref = _subsample(len(P), cfg.refine_points, rng)
+    P_ref = P[idx_ref]
+    refined = []
+    for T in starts:
+        # the search's scale comes from the rays' depths (robust): the refinement may correct
+        # it, not run away with it (a shrinking cloud fits any wall)
+        s0 = float(np.cbrt(np.linalg.det(T[:3, :3])))
+        opts = _refine_options(cfg, threads)
+        opts.scale_bounds = (s0 / cfg.refine_scale_range, s0 * cfg.refine_scale_range)
+        out = run_icp(P_ref, target, T, opts)
+        f = fit_terms(P_ref, out.T, target, cfg, noise, space=space, cameras=C, threads=threads)
+        refined.append((f["fit_score"], out))
+    refined.sort(key=lambda r: -r[0])
+    timings["refine"] = time.perf_counter() - t0
+    best = refined[0][1]
+    T, converged, reason, iterations, history, t_fine = refine_pose(P, target, best.T, cfg, threads=threads, rng=rng)
+    timings.update(t_fine)
+    t0 = time.perf_counter()
+    # the alternatives get the same polish as the best before the margin is taken: a start that
+    # was stopped short of its basin's floor is no alternative, one that settles > assess_distinct_mm
+    # away is one (and stays one: nothing later resets the margin)
+    ref = P_ref[:: max(1, len(P_ref) // 256)]
+    alternatives = []
+    polished = 0
+    for _, out in refined[1:]:
+        d = sv.apply(out.T, ref) - sv.apply(T, ref)
+        if np.sqrt(np.mean(np.sum(d * d, axis=1))) <= cfg.assess_distinct_mm:
+            continue
+        if polished < cfg.assess_polish_alternatives:
+            polished += 1
+            alternatives.append(run_icp(P_ref, target, out.T, _fine_options(cfg, out.T, threads)).T)
+        else:  # unpolished: its fit can only improve, so it only makes the margin more cautious
+            alternatives.append(out.T)
+    v = assess_pose(P_ref, T, target, cfg, space=space, cameras=C, alternatives=alternatives,
+                    converged=converged, reason=reason, noise_cloud=noise, threads=threads)
+    timings["assess"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t_start
+    scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
+    reg = Registration(
+        T_ct_from_cloud=T, scale=scale, rms_mm=v.rms_mm, inlier_fraction=v.inlier_fraction,
+        inlier_threshold_mm=v.inlier_threshold_mm, iterations=iterations, converged=converged, reason=reason,
+        success=v.success, confidence=v.confidence, failure_reason=v.failure_reason,
+        history=best.history + history, timings=timings, candidates=res.evaluated, relative_rms=v.relative_rms,
+        margin=v.margin, eig_ratio=v.eig_ratio, expected_rms_mm=v.expected_rms_mm,
+        visible_fraction=v.visible_fraction, search="cameras+prior" if prior is not None else "cameras",
+        predicted_error_mm=v.predicted_error_mm,
+    )
+    log.debug("registration: %s", {k: val for k, val in reg.to_json().items() if k != "history"})
     return reg

@@ -65,6 +65,64 @@ class RegisterConfig:
     trim_fraction: float = 0.7
     """Fraction of matches (smallest distances) kept by the coarse and refine stages."""
 
+    # --- search with camera centres (pipeline.register.search.camera_search) ---------------
+    search_positions: int = 3000
+    """Most interior CT positions tried for the cameras' centroid (the grid coarsens to fit)."""
+
+    search_cube_cells: int = 12
+    """Cube-map cells per face side of the per-position depth tables (6 n^2 directions)."""
+
+    search_directions: int = 120
+    """Directions tried for the cameras' mean viewing direction (Fibonacci sphere)."""
+
+    search_rolls: int = 18
+    """Rolls about the viewing direction tried for each direction."""
+
+    search_rays: int = 12
+    """Rays (cloud points spread over the view) scoring every hypothesis on the depth tables."""
+
+    search_rays_fine: int = 48
+    """Rays of the exact re-scoring of the best ``search_keep`` hypotheses."""
+
+    search_log_tolerance: float = 0.1
+    """Tolerance of a ray's log scale around the hypothesis' median (0.1 = 10 %)."""
+
+    search_keep: int = 8000
+    """Hypotheses kept from the table scoring for the exact ray re-scoring."""
+
+    search_climb: int = 2000
+    """Hypotheses (best by exact rays) improved by random hill climbing off the grid."""
+
+    search_climb_rounds: int = 6
+    """Rounds of that hill climbing (one perturbation per hypothesis and round)."""
+
+    search_verify: int = 300
+    """Hypotheses refined together by a short trimmed ICP and checked for the camera path's free space."""
+
+    search_icp_iterations: int = 8
+    """Iterations of that batched ICP."""
+
+    search_verify_points: int = 300
+    """Cloud points of that batched ICP."""
+
+    search_distinct_fraction: float = 0.05
+    """Starts closer than this fraction of the cloud's RMS radius (RMS over the cloud) are one."""
+
+    search_starts: int = 12
+    """Distinct starts refined by ICP (the runner-up gives the margin)."""
+
+    prior_rotations: int = 500
+    """Rotations sampled within the prior's rotation tolerance."""
+
+    init_tolerance_mm: float = 15.0
+    """Prior (``--init`` / ``--landmarks``): largest position error of the prior (CT mm)."""
+
+    init_tolerance_deg: float = 30.0
+    """Prior: largest rotation error of the prior (degrees)."""
+
+    init_tolerance_scale: float = 2.0
+    """Prior: largest scale factor between the prior and the truth (>= 1)."""
+
     # --- fine stage ----------------------------------------------------------------------------
     fine_points: int = 20000
     """Cloud points of the fine stage before the full-resolution iterations (0 = all)."""
@@ -100,3 +158,47 @@ class RegisterConfig:
     min_margin: float = 0.1
     """A result whose trimmed residual is not at least this fraction better than the best
     distinct alternative fails (ambiguous fit, e.g. a featureless tube)."""
+
+    min_eig_ratio: float = 0.005
+    """Observability: a result whose normalised 7x7 point-to-plane information matrix has a
+    smallest/largest eigenvalue ratio below this is flagged (e.g. a view that slides along a
+    straight lumen)."""
+
+    assess_deformation_mm: float = 0.3
+    """Allowance (CT mm) for smooth deformation the cloud cannot show (tissue motion, MVS bias),
+    added in quadrature to the cloud's own noise for the expected residual."""
+
+    assess_inlier_sigmas: float = 3.0
+    """Inliers lie within this many expected residuals of the CT."""
+
+    assess_max_rms_ratio: float = 1.5
+    """A result whose inlier RMS exceeds this multiple of the expected residual fails."""
+
+    assess_min_visible_fraction: float = 0.9
+    """With camera centres: a result where fewer inliers are visible from a camera (no CT wall in
+    between) fails."""
+
+    assess_visibility_points: int = 1500
+    """Inliers tested for visibility (evenly spread)."""
+
+    assess_distinct_mm: float = 1.0
+    """An alternative pose farther than this (RMS over the cloud, CT mm) is distinct: its fit
+    gives the margin."""
+
+    assess_min_margin: float = 0.05
+    """With camera centres: the best pose's fit score (residual kernel x visible fraction) must
+    beat the best distinct alternative (polished by the same refinement) by this fraction."""
+
+    assess_polish_alternatives: int = 3
+    """Best distinct alternatives polished by the refinement before the margin is taken."""
+
+    refine_scale_range: float = 1.25
+    """With camera centres: the refinement keeps the scale within this factor of its start's."""
+
+    assess_deformation_correlation_mm: float = 10.0
+    """Correlation length (mm) assumed for that smooth deformation (how many independent
+    patches of it a view averages)."""
+
+    assess_max_predicted_error_mm: float = 0.8
+    """A result whose predicted error (deformation allowance along the weakest direction of the
+    fit) exceeds this fails as weakly observable."""

@@ -109,6 +109,47 @@ def load_landmarks(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return a, b
 
 
+def load_camera_centres(path: Path) -> np.ndarray:
+    """Camera centres (K,3) in the cloud's frame: the sfm stage's ``cameras.json`` or a text
+    file of N x 3 numbers (comma or space separated, '#' comments)."""
+    path = require_file(path, "camera centres")
+    if path.suffix.lower() == ".json":
+        from pipeline.report.stage import load_cameras
+
+        C, _ = load_cameras(path)
+    else:
+        try:
+            text = path.read_text(encoding="utf-8").replace(",", " ")
+            rows = [r.split() for r in text.splitlines() if r.strip() and not r.lstrip().startswith("#")]
+            C = np.asarray(rows, dtype=np.float64)
+        except ValueError as exc:
+            raise InputError(f"{path}: cannot read camera centres ({exc}); write one 'x y z' row per camera") from exc
+    if C.ndim != 2 or C.shape[1] != 3 or len(C) == 0 or not np.isfinite(C).all():
+        raise InputError(f"{path}: expected N x 3 finite camera centres (cloud frame), got shape {C.shape}")
+    return C
+
+
+def parse_tolerance(text: str) -> tuple[float, float, float]:
+    """``'15mm,30deg,2x'`` -> (15.0, 30.0, 2.0); any order, units required."""
+    mm = deg = fac = None
+    for part in str(text).replace(" ", "").split(","):
+        low = part.lower()
+        try:
+            if low.endswith("mm"):
+                mm = float(low[:-2])
+            elif low.endswith("deg"):
+                deg = float(low[:-3])
+            elif low.endswith("x"):
+                fac = float(low[:-1])
+            else:
+                raise ValueError(part)
+        except ValueError:
+            raise InputError(f"--init-tolerance {text!r}: write e.g. '15mm,30deg,2x' (position, rotation, scale factor)") from None
+    if mm is None or deg is None or fac is None or mm < 0 or deg < 0 or fac < 1:
+        raise InputError(f"--init-tolerance {text!r}: give all three, e.g. '15mm,30deg,2x' (mm >= 0, deg >= 0, factor >= 1)")
+    return mm, deg, fac
+
+
 def run(
     cfg: RegisterConfig,
     *,
@@ -117,6 +158,8 @@ def run(
     out_dir: Path,
     init: Path | None = None,
     landmarks: Path | None = None,
+    cameras: Path | None = None,
+    units: str = "mm",
 ) -> RegisterResult:
     """Register ``cloud`` to ``ct_mesh`` (from the ``ct`` stage, mm); write the results.
 
@@ -129,9 +172,17 @@ def run(
     from pipeline.ct.mesh_io import load_ct_mesh
     from pipeline.register.tree import build_tree
 
+    from pipeline.ct.stage import check_units
+
     t0 = time.perf_counter()
     P = load_cloud(Path(cloud))
-    V, F = load_ct_mesh(Path(ct_mesh), "mm")
+    V, F = load_ct_mesh(Path(ct_mesh), units)
+    # the ct stage's unit and sanity checks (a mesh in metres is an error, not a failed fit)
+    for w in check_units(V.max(axis=0) - V.min(axis=0), units, str(ct_mesh)):
+        log.warning("%s", w)
+    C = None
+    if cameras is not None:
+        C = load_camera_centres(Path(cameras))
     T_init = None
     init_kind = "automatic"
     if init is not None:
@@ -146,11 +197,12 @@ def run(
         init_kind = f"landmarks {landmarks}"
     tree = build_tree(V, F)
     t_load = time.perf_counter() - t0
-    reg: Registration = register_points(P, tree, V, F, cfg, T_init=T_init)
+    reg: Registration = register_points(P, tree, V, F, cfg, T_init=T_init, cameras=C)
     reg.timings["load"] = t_load
     out_dir = Path(out_dir)
     data = reg.to_json()
-    data.update(cloud=str(cloud), ct_mesh=str(ct_mesh), init=init_kind, n_points=int(len(P)), n_faces=int(len(F)))
+    data.update(cloud=str(cloud), ct_mesh=str(ct_mesh), init=init_kind, n_points=int(len(P)), n_faces=int(len(F)),
+                cameras=str(cameras) if C is not None else None, n_cameras=0 if C is None else int(len(C)))
     aligned = sv.apply(reg.T_ct_from_cloud, P)
     from pipeline._o3d import o3d
 

@@ -1,0 +1,225 @@
+"""The verdict on a pose (the last of search / refine / assess): checks a wrong pose cannot pass.
+
+* **Residuals against the cloud's own noise.** The noise a cloud carries is measured on the
+  cloud itself (the spread of each point about the plane of its neighbours, converted to mm
+  with the pose's scale), plus an allowance for smooth deformation (tissue motion, MVS bias)
+  the cloud cannot see. Inliers are the points within ``assess_inlier_sigmas`` of that; too
+  few inliers, or an inlier RMS above the expected, fail.
+* **Free space.** With camera centres: every camera must be enclosed by the CT walls, the
+  path between consecutive cameras free, and the inliers visible, i.e. for each a camera
+  whose ray reaches it without crossing a wall first.
+* **A margin against the best distinct alternative** of the search (a pose more than
+  ``assess_distinct_mm`` away, RMS over the cloud): its fit score (inlier fraction x visible
+  fraction) must be at least ``min_margin`` lower. Nothing later resets this.
+* **Observability.** The smallest/largest eigenvalue of the normalised 7x7 point-to-plane
+  information matrix of the inliers on their CT faces; below ``min_eig_ratio`` the view
+  cannot fix the pose (e.g. it slides along a straight lumen) and the result is flagged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pipeline.register import solvers as sv
+
+_MODES = ("rotates about x", "rotates about y", "rotates about z", "slides along x", "slides along y",
+          "slides along z", "scale")
+
+
+def cloud_noise(points: np.ndarray, k: int = 12, max_points: int = 3000, seed: int = 0) -> float:
+    """Noise of a cloud in its own units: median over points of the RMS distance of the ``k``
+    nearest neighbours to their best plane (corrected for the plane's 3 fitted parameters)."""
+    P = np.asarray(points, np.float64)
+    if len(P) <= k:
+        return 0.0
+    rng = np.random.default_rng(seed)
+    q = P[rng.choice(len(P), size=min(len(P), max_points), replace=False)]
+    _, nb = cKDTree(P).query(q, k=k)
+    X = P[nb] - P[nb].mean(axis=1, keepdims=True)
+    lam = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", X, X) / k)[:, 0]
+    return float(np.sqrt(np.median(np.maximum(lam, 0.0)) * k / (k - 3)))
+
+
+def information_eig_ratio(points_mm: np.ndarray, normals: np.ndarray) -> tuple[float, np.ndarray]:
+    """(lambda_min / lambda_max, weakest eigenvector) of the 7x7 point-to-plane information
+    matrix: rotation, translation, scale about the centroid, coordinates in RMS radii."""
+    P = np.asarray(points_mm, float)
+    n = np.asarray(normals, float)
+    c = P.mean(axis=0)
+    r = float(np.sqrt(np.mean(np.sum((P - c) ** 2, axis=1)))) or 1.0
+    x = (P - c) / r
+    J = np.hstack([np.cross(x, n), n, np.einsum("ij,ij->i", n, x)[:, None]])
+    w, E = np.linalg.eigh(J.T @ J / max(len(P), 1))
+    return float(max(w[0], 0.0) / max(w[-1], 1e-300)), E[:, 0]
+
+
+def predicted_error_mm(points_mm: np.ndarray, normals: np.ndarray, deformation_mm: float, correlation_mm: float) -> float:
+    """Expected RMS displacement (mm) of the points that a smooth normal deformation of RMS
+    ``deformation_mm`` and correlation length ``correlation_mm`` causes along the weakest
+    direction of the fit: deformation / sqrt(lambda_min) / sqrt(independent patches), with
+    lambda_min the smallest eigenvalue of the per-point information matrix in mm units."""
+    P = np.asarray(points_mm, float)
+    n = np.asarray(normals, float)
+    c = P.mean(axis=0)
+    r = float(np.sqrt(np.mean(np.sum((P - c) ** 2, axis=1)))) or 1.0
+    x = (P - c) / r  # parameters in mm of displacement at the RMS radius
+    J = np.hstack([np.cross(x, n), n, np.einsum("ij,ij->i", n, x)[:, None]])
+    lam = float(max(np.linalg.eigvalsh(J.T @ J / max(len(P), 1))[0], 1e-12))
+    patches = max(1.0, np.pi * r * r / (correlation_mm * correlation_mm))
+    return float(deformation_mm / np.sqrt(lam) / np.sqrt(patches))
+
+
+def weakest_mode(vec: np.ndarray, axis_mm: np.ndarray | None = None) -> str:
+    """Words for the weakest eigenvector: 'slides along the lumen', 'rolls about ...', ..."""
+    rot, tr, sc = np.linalg.norm(vec[:3]), np.linalg.norm(vec[3:6]), abs(vec[6])
+    kind = int(np.argmax([rot, tr, sc]))
+    if kind == 1:
+        return "slides along the lumen"
+    if kind == 0:
+        return "rolls about the lumen axis"
+    return "its scale is not determined"
+
+
+@dataclass
+class Assessment:
+    """The verdict on one pose."""
+
+    success: bool
+    confidence: float
+    """0..1; 0 when a check failed (success rate per confidence bin: benchmarks/register.md)."""
+    failure_reason: str
+    """Empty on success; otherwise the failed checks, '; '-separated."""
+    fit_score: float
+    """Inlier fraction x visible fraction (what the margin compares)."""
+    inlier_fraction: float
+    inlier_threshold_mm: float
+    rms_mm: float
+    """RMS distance of the inliers to the CT (mm)."""
+    expected_rms_mm: float
+    """RMS the inliers should have: sqrt(noise^2 + deformation allowance^2)."""
+    cloud_noise_mm: float
+    """The cloud's own noise (mm at this pose's scale)."""
+    visible_fraction: float
+    """Fraction of the inliers that a camera sees without a wall in between (1 without cameras)."""
+    cameras_in_lumen: bool
+    eig_ratio: float
+    margin: float
+    """Relative fit-score margin over the best distinct alternative (1 = none)."""
+    predicted_error_mm: float
+    """Error the deformation allowance could cause along the weakest direction (mm)."""
+    relative_rms: float
+    checks: dict = field(default_factory=dict)
+
+
+def fit_terms(points: np.ndarray, T: np.ndarray, target, cfg, noise_cloud: float, *, space=None,
+              cameras: np.ndarray | None = None, threads: int | None = None) -> dict:
+    """Residual, inlier, free-space and observability terms of pose ``T`` (no verdict)."""
+    P = np.asarray(points, np.float64)
+    s = float(np.cbrt(np.linalg.det(T[:3, :3])))
+    X = sv.apply(T, P)
+    r = target.tree.closest_points(X, threads=threads)
+    dist = np.asarray(r.distances)
+    faces = np.asarray(r.faces, np.int64)
+    noise_mm = noise_cloud * s
+    expected = float(np.hypot(noise_mm, cfg.assess_deformation_mm))
+    thr = cfg.assess_inlier_sigmas * expected
+    inl = dist <= thr
+    rms = float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else np.inf
+    out = dict(dist=dist, inliers=inl, threshold_mm=thr, expected_rms_mm=expected, noise_mm=noise_mm, rms_mm=rms,
+               inlier_fraction=float(inl.mean()), visible_fraction=1.0, cameras_in_lumen=True, scale=s)
+    if space is not None and cameras is not None and len(cameras) and inl.any():
+        cams = sv.apply(T, np.asarray(cameras, np.float64).reshape(-1, 3))
+        enc = space.enclosure(cams)
+        path_free = True
+        if len(cams) > 1:
+            path_free = not space.blocked(cams[:-1], cams[1:], 0.0).any()
+        out["cameras_in_lumen"] = bool(enc.min() >= 0.5 and path_free)
+        idx = np.flatnonzero(inl)
+        if len(idx) > cfg.assess_visibility_points:
+            idx = idx[np.linspace(0, len(idx) - 1, cfg.assess_visibility_points).astype(int)]
+        kc = cams if len(cams) <= 8 else cams[np.linspace(0, len(cams) - 1, 8).astype(int)]
+        seen = np.zeros(len(idx), bool)
+        for c in kc:
+            seen |= ~space.blocked(c, X[idx], thr + 0.02 * np.linalg.norm(X[idx] - c, axis=1).max())
+        out["visible_fraction"] = float(seen.mean())
+    # continuous fit score in [0, 1]: a kernel of the residuals (1 at 0, 0 beyond the inlier
+    # threshold) times the visible fraction, 0 with a camera outside the lumen
+    kern = float(np.mean(np.maximum(0.0, 1.0 - (dist / thr) ** 2)))
+    out["fit_score"] = kern * out["visible_fraction"] * float(out["cameras_in_lumen"])
+    if inl.sum() >= 7:
+        ratio, vec = information_eig_ratio(X[inl], target.face_normals[faces[inl]])
+    else:
+        ratio, vec = 0.0, np.eye(7)[3]
+    out["eig_ratio"], out["weakest"] = ratio, vec
+    out["predicted_error_mm"] = (predicted_error_mm(X[inl], target.face_normals[faces[inl]], cfg.assess_deformation_mm / 2,
+                                                    cfg.assess_deformation_correlation_mm) if inl.sum() >= 7 else np.inf)
+    c = X[inl].mean(axis=0) if inl.any() else X.mean(axis=0)
+    rad = float(np.sqrt(np.mean(np.sum((X[inl] - c) ** 2, axis=1)))) if inl.sum() > 3 else 0.0
+    out["relative_rms"] = rms / max(rad, 1e-300)
+    return out
+
+
+def assess_pose(points: np.ndarray, T: np.ndarray, target, cfg, *, space=None, cameras=None,
+                alternatives: list[np.ndarray] = (), converged: bool = True, reason: str = "converged",
+                noise_cloud: float | None = None, threads: int | None = None) -> Assessment:
+    """The verdict on ``T_ct_from_cloud`` ``T`` for ``points`` (see the module docstring).
+
+    Args:
+        alternatives: other poses the search refined; the best one more than
+            ``cfg.assess_distinct_mm`` from ``T`` gives the margin.
+        converged, reason: the refinement's convergence (a failure is a failed check).
+    """
+    P = np.asarray(points, np.float64)
+    if noise_cloud is None:
+        noise_cloud = cloud_noise(P)
+    f = fit_terms(P, T, target, cfg, noise_cloud, space=space, cameras=cameras, threads=threads)
+    failures = []
+    if not converged:
+        failures.append(f"did not converge ({reason})")
+    if f["inlier_fraction"] < cfg.min_inlier_fraction:
+        failures.append(f"only {f['inlier_fraction']:.0%} of the points lie within {f['threshold_mm']:.2g} mm "
+                        f"({cfg.assess_inlier_sigmas:g} x the expected {f['expected_rms_mm']:.2g} mm) of the CT")
+    if not (f["rms_mm"] <= cfg.assess_max_rms_ratio * f["expected_rms_mm"]):
+        failures.append(f"inlier RMS {f['rms_mm']:.3g} mm > {cfg.assess_max_rms_ratio:g} x the expected {f['expected_rms_mm']:.2g} mm")
+    if not (f["relative_rms"] <= cfg.max_relative_rms) and not (space is not None and cameras is not None):
+        # (the bare cloud's sanity check; with cameras the expected residual above is the test)
+        failures.append(f"RMS is {f['relative_rms']:.3f} of the cloud radius > {cfg.max_relative_rms}")
+    if not (cfg.min_scale <= f["scale"] <= cfg.max_scale):
+        failures.append(f"scale {f['scale']:.3g} outside [{cfg.min_scale}, {cfg.max_scale}]")
+    if not f["cameras_in_lumen"]:
+        failures.append("free space: a camera lies outside the CT lumen or behind a wall")
+    if f["visible_fraction"] < cfg.assess_min_visible_fraction:
+        failures.append(f"free space: only {f['visible_fraction']:.0%} of the inliers are visible from a camera "
+                        "(a CT wall lies between them)")
+    margin = 1.0
+    ref = P[:: max(1, len(P) // 256)]
+    for Ta in alternatives:
+        d = sv.apply(Ta, ref) - sv.apply(T, ref)
+        if np.sqrt(np.mean(np.sum(d * d, axis=1))) <= cfg.assess_distinct_mm:
+            continue
+        fa = fit_terms(P, Ta, target, cfg, noise_cloud, space=space, cameras=cameras, threads=threads)
+        m = (f["fit_score"] - fa["fit_score"]) / max(f["fit_score"], fa["fit_score"], 1e-300)
+        margin = min(margin, float(m))
+    if margin < cfg.assess_min_margin:
+        failures.append(f"ambiguous: a pose more than {cfg.assess_distinct_mm:g} mm away fits within {max(margin, 0):.0%} of the best")
+    if f["eig_ratio"] < cfg.min_eig_ratio:
+        failures.append(f"unobservable: the view {weakest_mode(f['weakest'])} (information ratio {f['eig_ratio']:.2g} < {cfg.min_eig_ratio})")
+    if not (f["predicted_error_mm"] <= cfg.assess_max_predicted_error_mm):
+        failures.append(f"weakly observable: the deformation allowance alone could move it by ~{f['predicted_error_mm']:.2g} mm "
+                        f"(> {cfg.assess_max_predicted_error_mm:g}); the view {weakest_mode(f['weakest'])}")
+    success = not failures
+    conf = 0.0
+    if success:
+        conf = float(min(1.0, margin / (3 * cfg.assess_min_margin))
+                     * min(1.0, cfg.assess_max_predicted_error_mm / max(2 * f["predicted_error_mm"], 1e-300)))
+        conf = max(conf, 1e-3)
+    return Assessment(
+        success=success, confidence=conf, failure_reason="; ".join(failures), fit_score=f["fit_score"],
+        inlier_fraction=f["inlier_fraction"], inlier_threshold_mm=f["threshold_mm"], rms_mm=f["rms_mm"],
+        expected_rms_mm=f["expected_rms_mm"], cloud_noise_mm=f["noise_mm"], visible_fraction=f["visible_fraction"],
+        cameras_in_lumen=f["cameras_in_lumen"], eig_ratio=f["eig_ratio"], margin=margin, predicted_error_mm=f["predicted_error_mm"], relative_rms=f["relative_rms"],
+        checks={"free_space_tested": space is not None and cameras is not None},
+    )

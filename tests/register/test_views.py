@@ -1,0 +1,198 @@
+"""Oracle tests of the search / refine / assess pieces on endoscope views (issue 14).
+
+The views are ray-cast from a camera path inside the lumen with smooth deformation, noise and
+outliers (``tests.fixtures.endoscope_views``), never the mesh itself cut to a crop.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.errors import InputError
+from pipeline.register import solvers as sv
+from pipeline.register.api import register_points
+from pipeline.register.assess import assess_pose, cloud_noise
+from pipeline.register.config import RegisterConfig
+from pipeline.register.freespace import FreeSpace, cube_directions, cube_index
+from pipeline.register.matching import Target
+from pipeline.register.search import camera_search
+from pipeline.register.stage import load_camera_centres, parse_tolerance
+from tests.fixtures.endoscope_views import ViewMaker, registration_errors_mm
+
+
+def _fast_cfg() -> RegisterConfig:
+    """A lighter search than the default (test time), same algorithm."""
+    return RegisterConfig(threads=2, search_positions=800, search_directions=80, search_rolls=12,
+                          search_keep=3000, search_climb=800)
+
+
+@pytest.fixture(scope="module")
+def airway():
+    from pipeline.phantom.anatomy import make_airway
+    from pipeline.phantom.config import AirwayConfig
+
+    a = make_airway(AirwayConfig(bifurcation=True, target_triangles=60_000), 0)
+    V, F = a.vertices_mm, a.faces
+    target = Target.from_mesh(V, F)
+    space = FreeSpace(V, F)
+    return V, F, target, space, ViewMaker(V, F)
+
+
+@pytest.fixture(scope="module")
+def real_airway():
+    """The real upper airway (PD01 pharynx + larynx + trachea, cm -> mm)."""
+    from pipeline.spatial.meshes import load_upper_airway_mm
+    from tests.conftest import shared_path
+
+    shared_path("upper-airway-pd01")
+    V, F = load_upper_airway_mm(shared_path())
+    return V, F, Target.from_mesh(V, F), FreeSpace(V, F), ViewMaker(V, F)
+
+
+def _observable_view(maker, seed):
+    rng = np.random.default_rng(seed)
+    for _ in range(20):
+        v = maker.make(rng)
+        if v.observable and v.eig_ratio > 0.01:
+            return v
+    raise AssertionError("no observable view")
+
+
+def test_cube_map_index_round_trip():
+    d = cube_directions(8)
+    assert np.array_equal(cube_index(d, 8), np.arange(len(d)))
+
+
+def test_generator_makes_view_like_clouds(airway):
+    V, F, target, space, maker = airway
+    v = maker.make(np.random.default_rng(3))
+    s = np.cbrt(np.linalg.det(v.T_cloud_from_ct[:3, :3]))
+    assert 0.1 <= s <= 10
+    # cameras 3 mm apart, in the air; surface points within 40 mm of some camera
+    assert np.allclose(np.linalg.norm(np.diff(v.cameras_ct, axis=0), axis=1), 3.0)
+    assert (space.enclosure(v.cameras_ct) >= 0.5).all()
+    d = np.linalg.norm(v.true_points_ct[:, None] - v.cameras_ct[None], axis=2).min(axis=1)
+    assert d.max() <= 40.0 + 1e-6
+    assert 0.12 < 1 - v.inlier.mean() < 0.18  # 15 % outliers
+    # the cloud is deformed and noisy: not the mesh itself
+    dist = np.asarray(target.tree.closest_points(sv.apply(v.T_ct_from_cloud, v.points[v.inlier])).distances)
+    assert 0.1 < np.sqrt(np.mean(dist ** 2)) < 0.4
+    assert 0.05 < cloud_noise(v.points) / s < 0.2
+
+
+def test_search_finds_the_planted_pose(real_airway):
+    V, F, target, space, maker = real_airway
+    found = []
+    for seed in (2, 3, 7):
+        v = _observable_view(maker, seed)
+        res = camera_search(v.points, v.cameras_cloud, target, space, RegisterConfig(), threads=2)
+        errs = [registration_errors_mm(h.T_ct_from_cloud, v)[0] for h in res.hypotheses]
+        found.append(min(errs))
+    # a random pose of these views is 30-100 mm off; the search's best start must lie within
+    # the refinement's basin (about 10 mm on a view 20-40 mm across) for most of them, and one
+    # start lands within 1 mm (the benchmark measures the rates: benchmarks/register.md)
+    assert sum(e < 12.0 for e in found) >= 2 and min(found) < 1.0, found
+
+
+def test_registration_with_cameras_succeeds_within_half_a_millimetre(real_airway):
+    V, F, target, space, maker = real_airway
+    v = _observable_view(maker, 2)
+    reg = register_points(v.points, target.tree, V, F, _fast_cfg(), target=target, cameras=v.cameras_cloud, space=space)
+    err, err_cam = registration_errors_mm(reg.T_ct_from_cloud, v)
+    assert reg.success, reg.failure_reason
+    assert err <= 0.5 and err_cam <= 0.5, (err, err_cam)
+    assert {"search", "refine", "fine", "assess", "total"} <= set(reg.timings)
+
+
+def test_prior_restricted_search(real_airway):
+    V, F, target, space, maker = real_airway
+    v = _observable_view(maker, 4)
+    rng = np.random.default_rng(0)
+    T = v.T_ct_from_cloud
+    ax = rng.normal(size=3)
+    ax /= np.linalg.norm(ax)
+    dR = sv.rodrigues(ax * np.deg2rad(20))
+    s = np.cbrt(np.linalg.det(T[:3, :3]))
+    c = sv.apply(T, v.cameras_cloud.mean(axis=0)[None])[0]
+    T_prior = sv.make_similarity(1.5 * s, dR @ (T[:3, :3] / s), np.zeros(3))
+    T_prior[:3, 3] = c + rng.normal(size=3) * 5 - T_prior[:3, :3] @ v.cameras_cloud.mean(axis=0)
+    reg = register_points(v.points, target.tree, V, F, _fast_cfg(), target=target, cameras=v.cameras_cloud,
+                          space=space, T_init=T_prior)
+    assert reg.search == "cameras+prior"
+    err, _ = registration_errors_mm(reg.T_ct_from_cloud, v)
+    assert reg.success and err <= 0.5, (err, reg.failure_reason)
+
+
+def test_free_space_rejects_a_mirrored_pose(airway):
+    V, F, target, space, maker = airway
+    v = _observable_view(maker, 5)
+    cfg = RegisterConfig()
+    T = v.T_ct_from_cloud
+    ok = assess_pose(v.points, T, target, cfg, space=space, cameras=v.cameras_cloud)
+    assert ok.success, ok.failure_reason
+    # turn the cloud over about a tangent of the wall at its centroid: the surface lands near
+    # itself, the cameras behind the wall
+    x = sv.apply(T, v.points[v.inlier])
+    c = x.mean(axis=0)
+    n = np.asarray(target.face_normals[np.asarray(target.tree.closest_points(c[None]).faces)[0]])
+    t = np.cross(n, [1.0, 0, 0])
+    t /= np.linalg.norm(t)
+    flip = np.eye(4)
+    flip[:3, :3] = sv.rodrigues(t * np.pi)
+    flip[:3, 3] = c - flip[:3, :3] @ c
+    bad = assess_pose(v.points, flip @ T, target, cfg, space=space, cameras=v.cameras_cloud)
+    assert not bad.success and "free space" in bad.failure_reason and bad.confidence == 0.0
+
+
+def test_verdict_fails_a_pose_two_millimetres_off(airway):
+    V, F, target, space, maker = airway
+    v = _observable_view(maker, 6)
+    cfg = RegisterConfig()
+    T = v.T_ct_from_cloud.copy()
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        u = rng.normal(size=3)
+        T_off = T.copy()
+        T_off[:3, 3] += 2.0 * u / np.linalg.norm(u)
+        a = assess_pose(v.points, T_off, target, cfg, space=space, cameras=v.cameras_cloud)
+        assert not a.success, "a pose 2 mm off passed"
+
+
+def test_unobservable_view_is_flagged():
+    from pipeline.spatial.meshes import bent_tube
+
+    # a straight, uniform tube: a view down it can slide along the axis and roll about it
+    V, F = bent_tube(40_000, radius_mm=8.0, length_mm=120.0, bend_deg=0.0, wobble=0.0)
+    target, space = Target.from_mesh(V, F), FreeSpace(V, F)
+    maker = ViewMaker(V, F)
+    v = maker.make(np.random.default_rng(0))
+    assert not v.observable
+    reg = register_points(v.points, target.tree, V, F, _fast_cfg(), target=target, cameras=v.cameras_cloud, space=space)
+    assert not reg.success and "unobservable" in reg.failure_reason
+
+
+def test_tolerance_and_camera_files(tmp_path):
+    assert parse_tolerance("15mm,30deg,2x") == (15.0, 30.0, 2.0)
+    assert parse_tolerance("2x, 5deg, 3mm") == (3.0, 5.0, 2.0)
+    with pytest.raises(InputError, match="15mm,30deg,2x"):
+        parse_tolerance("15,30,2")
+    p = tmp_path / "c.txt"
+    p.write_text("# x y z\n0 0 0\n1, 2, 3\n", encoding="utf-8")
+    assert load_camera_centres(p).shape == (2, 3)
+    p.write_text("0 0\n", encoding="utf-8")
+    with pytest.raises(InputError, match="N x 3"):
+        load_camera_centres(p)
+
+
+def test_register_stage_rejects_a_mesh_in_metres(tmp_path, airway):
+    from pipeline.ct.mesh_io import save_mesh_ply
+    from pipeline.register.stage import run
+
+    V, F, *_ = airway
+    mesh = tmp_path / "ct_m.ply"
+    save_mesh_ply(mesh, V / 1000.0, F)
+    cloud = tmp_path / "c.npy"
+    np.save(cloud, V[:100])
+    with pytest.raises(InputError, match="looks like metres; pass --units m"):
+        run(RegisterConfig(), cloud=cloud, ct_mesh=mesh, out_dir=tmp_path / "o")
