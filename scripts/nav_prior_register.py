@@ -51,6 +51,10 @@ def visible_cloud(V, F, poses, rng, n_points=20000, fov_deg=100.0, rays=40, nois
     return np.concatenate([P, rng.uniform(lo, hi, size=(n_out, 3))])
 
 
+TOL_K = 3.0
+METHODS: list[str] | None = None
+
+
 def one(seed: int, work: Path, frames: int, path_mm: float) -> dict:
     from pipeline.geometry import apply, invert, make_similarity, random_rotation
     from pipeline.nav import stage as tracker_stage
@@ -103,12 +107,22 @@ def one(seed: int, work: Path, frames: int, path_mm: float) -> dict:
         out["prior_centre_rms_mm"] = centre_rms(np.asarray(prior["T_ct_from_cloud"]))
         out["prior_tolerance"] = prior["tolerance"]
     runs = {"auto": {}}
+    params = inspect.signature(register_points).parameters
+    if "cameras" in params:  # the registration's camera search (and its prior, below)
+        runs["auto_cameras"] = {"cameras": centres_cloud}
     if prior:
         runs["prior_as_init"] = {"T_init": np.asarray(prior["T_ct_from_cloud"])}
-        params = inspect.signature(register_points).parameters
-        if "init_tolerance" in params:  # the registration's prior with a tolerance (issue: REG)
-            runs["prior_with_tolerance"] = {"T_init": np.asarray(prior["T_ct_from_cloud"]), "init_tolerance": prior["tolerance"]}
+        if "prior" in params and "cameras" in params:  # the registration's prior with a tolerance
+            from pipeline.register.search import Prior
+
+            tol = dict(prior["tolerance"])
+            tol["translation_mm"] *= TOL_K / 3.0  # prior_tolerance() is 3 x (stated accuracy + fit error)
+            tol["rotation_deg"] *= TOL_K / 3.0
+            runs["prior_with_tolerance"] = {"cameras": centres_cloud, "prior": Prior(
+                np.asarray(prior["T_ct_from_cloud"]), tol["translation_mm"], tol["rotation_deg"], tol["scale_ratio"])}
     for name, kw in runs.items():
+        if METHODS and name not in METHODS:
+            continue
         t0 = time.perf_counter()
         reg = register_points(cloud, tree, V, F, rcfg, **kw)
         rms = centre_rms(reg.T_ct_from_cloud)
@@ -124,7 +138,12 @@ def main() -> None:
     ap.add_argument("--path-mm", type=float, default=30.0)
     ap.add_argument("--work", type=Path, default=Path("/tmp/nav_prior"))
     ap.add_argument("--out", type=Path, default=Path("benchmarks/tracker_prior"))
+    ap.add_argument("--tolerance-k", type=float, default=3.0,
+                    help="prior tolerance = k x (stated accuracy + fit error); the stage uses 3")
+    ap.add_argument("--methods", nargs="+", default=None, help="only these registrations (default all)")
     a = ap.parse_args()
+    global TOL_K, METHODS
+    TOL_K, METHODS = a.tolerance_k, a.methods
     from pipeline.log import setup_logging
 
     setup_logging(-1)
@@ -133,12 +152,14 @@ def main() -> None:
         rows.append(one(s, a.work, a.frames, a.path_mm))
         print(json.dumps(rows[-1]), flush=True)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    methods = [m for m in ("auto", "prior_as_init", "prior_with_tolerance") if any(m in r for r in rows)]
+    methods = [m for m in ("auto", "auto_cameras", "prior_as_init", "prior_with_tolerance") if any(m in r for r in rows)]
     summary = {m: {"ok": sum(r[m]["ok"] for r in rows if m in r), "of": sum(m in r for r in rows),
                    "ok_straight": sum(r[m]["ok"] for r in rows if m in r and r["straight"]),
                    "max_centre_rms_mm_of_flagged_success": max([r[m]["centre_rms_mm"] for r in rows if m in r and r[m]["success_flag"]],
                                                                default=float("nan"))} for m in methods}
-    cmd = "OMP_NUM_THREADS=2 nice -n 10 .venv/bin/python scripts/nav_prior_register.py --seeds " + " ".join(map(str, a.seeds))
+    cmd = ("OMP_NUM_THREADS=2 nice -n 10 .venv/bin/python scripts/nav_prior_register.py --seeds " + " ".join(map(str, a.seeds))
+           + (f" --tolerance-k {a.tolerance_k:g}" if a.tolerance_k != 3.0 else "")
+           + (" --methods " + " ".join(a.methods) if a.methods else ""))
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.with_suffix(".json").write_text(json.dumps({"summary": summary, "rows": rows, "commit": commit, "command": cmd,
                                                       "machine": platform.platform()}, indent=2) + "\n")
