@@ -6,7 +6,9 @@
 phantom:
   # Random seed; the same seed gives the same phantom bit for bit.
   seed: 0
-  # Procedural anatomy (ignored when a mesh is given).
+  # Procedural anatomy when no mesh is given: 'airway' (a tube) or 'nasal' (the nasal cavity).
+  anatomy: airway
+  # Procedural airway (ignored when a mesh is given).
   airway:
     # Centreline length of the tube (parent + child for a bifurcation), mm.
     length_mm: 120.0
@@ -38,6 +40,46 @@ phantom:
     target_triangles: 60000
     # Arc-length step of the output centreline, mm.
     centerline_step_mm: 0.5
+  # Procedural nasal cavity (``anatomy: nasal``).
+  nasal:
+    # From the nostril end to the choana (where the septum ends), mm.
+    length_mm: 65.0
+    # From the floor of the nose to the roof (the olfactory cleft), mm.
+    height_mm: 44.0
+    # Septum to lateral wall at the floor, mm.
+    floor_width_mm: 15.0
+    # Septum to lateral wall at the roof (olfactory cleft), mm.
+    cleft_width_mm: 4.0
+    # Width of the common meatus: septum to the medial face of every turbinate, mm.
+    meatus_mm: 4.0
+    # Height of the inferior turbinate's axis above the floor, mm.
+    inferior_y_mm: 8.5
+    # Radius of the inferior turbinate, mm.
+    inferior_radius_mm: 4.0
+    # Height of the middle turbinate's axis, mm.
+    middle_y_mm: 21.5
+    # Radius of the middle turbinate, mm.
+    middle_radius_mm: 3.6
+    # Height of the superior turbinate's axis, mm.
+    superior_y_mm: 32.5
+    # Radius of the superior turbinate, mm.
+    superior_radius_mm: 2.3
+    # Drop of each turbinate's axis from its anterior to its posterior end, mm.
+    droop_mm: 1.0
+    # Height of the nasopharynx's centre, mm.
+    nasopharynx_y_mm: 16.0
+    # Semi-axes (lateral, vertical, posterior) of the ellipsoidal nasopharynx, mm.
+    nasopharynx_radii_mm: [15.0, 14.0, 12.0]
+    # Smooth-union blend radius where walls meet, mm.
+    blend_mm: 1.0
+    # Amplitude of the smooth random relief of the walls, mm.
+    relief_mm: 0.2
+    # Size of the relief's bumps, mm.
+    relief_scale_mm: 6.0
+    # Grid step of the implicit surface (marching cubes), mm; sets the mesh resolution.
+    voxel_mm: 0.4
+    # The designed endoscope path keeps at least this distance from every wall, mm.
+    path_clearance_mm: 2.0
   # Camera path.
   path:
     # Optional camera path: .npy or text (M,3) points in mm, entry first ('' = the centreline).
@@ -62,6 +104,9 @@ phantom:
     jitter_mm: 0.02
     # Standard deviation of the per-frame rotation jitter, degrees.
     jitter_deg: 0.15
+    # Shrink the lateral offsets until every camera centre is at least this far from the wall
+    # (besides 40 % of the local radius), mm; the nasal preset uses 1.5.
+    min_clearance_mm: 0.0
   # Camera, light and sensor.
   endoscope:
     # Number of frames rendered along the path.

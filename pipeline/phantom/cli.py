@@ -37,6 +37,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--appearance", choices=["textured", "realistic"], default="textured",
                    help="appearance preset under --config/--set: 'textured' (rich mucosa, the default) or "
                         "'realistic' (calibrated to real sinus video: smooth mucosa, wet highlights, blur, compression)")
+    p.add_argument("--anatomy", choices=["airway", "nasal"], default=None,
+                   help="procedural anatomy when no --mesh is given: the airway tube (default) or the nasal cavity "
+                        "(septum, turbinates, meatus, nasopharynx; configs/phantom-nasal.yaml sets its camera path)")
 
 
 def apply_overrides(args: argparse.Namespace, cfg) -> None:
@@ -65,6 +68,8 @@ def main(args: argparse.Namespace, cfg: "pipeline.config.Config") -> int:
         cfg = load_config(args.config, args.overrides, base=appearance_preset(args.appearance))
     pcfg = cfg.phantom
     apply_overrides(args, pcfg)
+    if getattr(args, "anatomy", None):
+        pcfg.anatomy = args.anatomy
     if args.frames is not None and args.frames < 1:
         raise InputError("--frames must be at least 1")
     res = run(pcfg, out_dir=args.out, mesh=args.mesh, mesh_units=args.units)

@@ -42,6 +42,50 @@ class AirwayConfig:
 
 
 @dataclass
+class NasalConfig:
+    """Procedural nasal cavity (one side, septum to lateral wall, with the nasopharynx), in mm."""
+
+    length_mm: float = 65.0
+    """From the nostril end to the choana (where the septum ends), mm."""
+    height_mm: float = 44.0
+    """From the floor of the nose to the roof (the olfactory cleft), mm."""
+    floor_width_mm: float = 15.0
+    """Septum to lateral wall at the floor, mm."""
+    cleft_width_mm: float = 4.0
+    """Septum to lateral wall at the roof (olfactory cleft), mm."""
+    meatus_mm: float = 4.0
+    """Width of the common meatus: septum to the medial face of every turbinate, mm."""
+    inferior_y_mm: float = 8.5
+    """Height of the inferior turbinate's axis above the floor, mm."""
+    inferior_radius_mm: float = 4.0
+    """Radius of the inferior turbinate, mm."""
+    middle_y_mm: float = 21.5
+    """Height of the middle turbinate's axis, mm."""
+    middle_radius_mm: float = 3.6
+    """Radius of the middle turbinate, mm."""
+    superior_y_mm: float = 32.5
+    """Height of the superior turbinate's axis, mm."""
+    superior_radius_mm: float = 2.3
+    """Radius of the superior turbinate, mm."""
+    droop_mm: float = 1.0
+    """Drop of each turbinate's axis from its anterior to its posterior end, mm."""
+    nasopharynx_y_mm: float = 16.0
+    """Height of the nasopharynx's centre, mm."""
+    nasopharynx_radii_mm: list[float] = field(default_factory=lambda: [15.0, 14.0, 12.0])
+    """Semi-axes (lateral, vertical, posterior) of the ellipsoidal nasopharynx, mm."""
+    blend_mm: float = 1.0
+    """Smooth-union blend radius where walls meet, mm."""
+    relief_mm: float = 0.2
+    """Amplitude of the smooth random relief of the walls, mm."""
+    relief_scale_mm: float = 6.0
+    """Size of the relief's bumps, mm."""
+    voxel_mm: float = 0.4
+    """Grid step of the implicit surface (marching cubes), mm; sets the mesh resolution."""
+    path_clearance_mm: float = 2.0
+    """The designed endoscope path keeps at least this distance from every wall, mm."""
+
+
+@dataclass
 class PathConfig:
     """Camera path along the centreline (or read from a file)."""
 
@@ -67,6 +111,9 @@ class PathConfig:
     """Standard deviation of the per-frame position jitter (hand tremor), mm."""
     jitter_deg: float = 0.15
     """Standard deviation of the per-frame rotation jitter, degrees."""
+    min_clearance_mm: float = 0.0
+    """Shrink the lateral offsets until every camera centre is at least this far from the wall
+    (besides 40 % of the local radius), mm; the nasal preset uses 1.5."""
 
 
 @dataclass
@@ -196,8 +243,12 @@ class PhantomConfig:
 
     seed: int = 0
     """Random seed; the same seed gives the same phantom bit for bit."""
+    anatomy: str = "airway"
+    """Procedural anatomy when no mesh is given: 'airway' (a tube) or 'nasal' (the nasal cavity)."""
     airway: AirwayConfig = field(default_factory=AirwayConfig)
-    """Procedural anatomy (ignored when a mesh is given)."""
+    """Procedural airway (ignored when a mesh is given)."""
+    nasal: NasalConfig = field(default_factory=NasalConfig)
+    """Procedural nasal cavity (``anatomy: nasal``)."""
     path: PathConfig = field(default_factory=PathConfig)
     """Camera path."""
     endoscope: EndoscopeConfig = field(default_factory=EndoscopeConfig)

@@ -88,8 +88,14 @@ def run(cfg: PhantomConfig, *, out_dir: Path, mesh: list[Path] | None = None, me
         raise InputError("phantom needs at least 1 frame (--frames N)")
     if mesh:
         airway = load_airway_mesh([Path(m) for m in mesh], mesh_units, cfg=cfg.airway)
-    else:
+    elif cfg.anatomy == "nasal":
+        from pipeline.phantom.nasal import make_nasal_cavity
+
+        airway = make_nasal_cavity(cfg.nasal, cfg.seed)
+    elif cfg.anatomy == "airway":
         airway = make_airway(cfg.airway, cfg.seed)
+    else:
+        raise InputError(f"phantom.anatomy {cfg.anatomy!r} unknown; use 'airway' or 'nasal'")
     intr = make_intrinsics(ecfg)
     poses = camera_path(airway, cfg.path, ecfg.frames, cfg.seed)
     texture = MucosaTexture(cfg.texture, cfg.seed)
@@ -151,6 +157,10 @@ def run(cfg: PhantomConfig, *, out_dir: Path, mesh: list[Path] | None = None, me
                    "iso_hu": -400.0, "seconds": round(time.perf_counter() - t0, 2),
                    "convention": "SimpleITK physical coordinates = mesh frame (mm); nibabel RAS negates x, y"}
     centres = poses[:, :3, 3]
+    from pipeline.phantom.anatomy import _Closest
+
+    # how close the endoscope came to the wall (a real scope needs room: the nasal path keeps >= 1.5 mm)
+    clearance = _Closest(airway.vertices_mm, airway.faces).query(centres)[2]
     path_len = float(np.linalg.norm(np.diff(centres, axis=0), axis=1).sum()) if len(centres) > 1 else 0.0
     summary = {
         "format_version": FORMAT_VERSION,
@@ -167,6 +177,7 @@ def run(cfg: PhantomConfig, *, out_dir: Path, mesh: list[Path] | None = None, me
         "frames": len(names),
         "camera_path_length_mm": path_len,
         "valid_fraction_mean": float(valid.mean()),
+        "camera_clearance_mm_min_median": [float(clearance.min()), float(np.median(clearance))],
         "exposure": [float(e) for e in exposures],
         "render_fps": render_fps,
         "render_cpu_s_per_frame": cpu_render / ecfg.frames,

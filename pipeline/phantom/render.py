@@ -148,7 +148,7 @@ def camera_path(airway: Airway, cfg: PathConfig, n_frames: int, seed: int) -> np
     # keep inside the lumen with clearance: shrink offsets where needed
     for _ in range(8):
         sd = closest.query(centres)[2]
-        bad = sd < 0.4 * r_local
+        bad = sd < np.maximum(0.4 * r_local, cfg.min_clearance_mm)
         if not bad.any():
             break
         offset[bad] *= 0.5
