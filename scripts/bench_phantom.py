@@ -31,7 +31,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--size", default="320x256")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--accuracy", nargs=2, action="append", metavar=("RUN", "PHANTOM"), default=None,
+                    help="instead of timing the renderer: the accuracy figures of the pipeline run folder RUN made "
+                         "from the phantom folder PHANTOM (pipeline.phantom.accuracy; repeatable), one JSON line each")
     args = ap.parse_args(argv)
+    if args.accuracy:
+        from pipeline.phantom.accuracy import run_accuracy
+
+        for run_dir, ph in args.accuracy:
+            print(json.dumps(dict(run_accuracy(run_dir, ph), bench="phantom_accuracy")))
+        return 0
     from pipeline.config import from_dict, merge, to_dict
     from pipeline.phantom.presets import APPEARANCE_PRESETS
 
