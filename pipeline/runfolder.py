@@ -372,13 +372,18 @@ class RunLock:
             if self._write_new():
                 break
             holder = _read_lock(self.path)
-            if holder is None:  # vanished between link and read, or unreadable: judge by age
+            if holder is None:  # released between our link and read, or unreadable (not written by endorecon)
                 try:
-                    if time.time() - self.path.stat().st_mtime > self.stale_s:
-                        self.path.unlink(missing_ok=True)
-                except OSError:
-                    pass
-                time.sleep(0.05)
+                    age = time.time() - self.path.stat().st_mtime
+                except FileNotFoundError:
+                    continue
+                if age > self.stale_s:
+                    self.path.unlink(missing_ok=True)
+                    continue
+                if deadline is not None and time.monotonic() >= deadline:
+                    raise RunFolderBusy(f"run folder {self.root} has an unreadable {LOCK_NAME}; if no run uses the "
+                                        f"folder, delete {self.path} and rerun")
+                time.sleep(POLL_S)
                 continue
             why = holder.dead(self.stale_s)
             if why is not None:
@@ -600,6 +605,10 @@ def clean_stale_temporaries(root: Path, stale_s: float = STALE_S) -> None:
         for p in root.glob(".*.tmp"):
             if p.is_dir() and _temp_owner_gone(p, lock.token, stale_s):
                 shutil.rmtree(p, ignore_errors=True)
+        for p in root.glob(f".{LOCK_NAME}.*"):  # a lock file half taken by a process that then died
+            owner = _parse_token(p.name[len(LOCK_NAME) + 2:])
+            if owner is not None and owner[0] == _HOST and not _pid_alive(owner[1], None):
+                p.unlink(missing_ok=True)
         _restore_swaps(root)
 
 

@@ -1,6 +1,6 @@
 """Benchmark ``endorecon batch`` against the same cases run one after another with ``endorecon run``.
 
-    nice -n 10 .venv/bin/python scripts/bench_batch.py [--cases 8] [--frames 10] [--size 128x96]
+    nice -n 10 .venv/bin/python scripts/bench_batch.py [--cases 8] [--frames 12] [--size 160x128]
                                                       [--ct none] [--work /tmp/bench_batch]
 
 Peers, measured in this one process, on the same phantom cohort (``endorecon phantom-cohort``),
@@ -93,8 +93,8 @@ def _overheads(cohort_json: Path) -> dict:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cases", type=int, default=8)
-    p.add_argument("--frames", type=int, default=10)
-    p.add_argument("--size", default="128x96")
+    p.add_argument("--frames", type=int, default=12)
+    p.add_argument("--size", default="160x128")
     p.add_argument("--path-length", type=float, default=6.0)
     p.add_argument("--ct", choices=("none", "mesh", "volume"), default="none")
     p.add_argument("--work", type=Path, default=Path("/tmp/bench_batch"))
@@ -142,6 +142,13 @@ def main() -> int:
     rerun = _overheads(batch_root / "cohort.json")
     rerun_info = json.loads((batch_root / "cohort.json").read_text())["batch"]
 
+    seq_stage_s = 0.0  # the sequential runs' time inside stages (without each process's start and imports)
+    for c in cases:
+        try:
+            recs = json.loads((seq_root / c["name"] / "run.json").read_text())["stages"].values()
+            seq_stage_s += sum(r.get("seconds") or 0.0 for r in recs)
+        except (OSError, ValueError, KeyError):
+            pass
     seq_points = {}
     for c in cases:
         try:
@@ -164,6 +171,8 @@ def main() -> int:
         "batch_engine_wall_s": first["engine_wall_s"],
         "speedup": round(seq_wall / batch_wall, 3),
         "speedup_engine_only": round(seq_wall / first["engine_wall_s"], 3),
+        "sequential_stage_s": round(seq_stage_s, 1),
+        "speedup_engine_vs_sequential_stages": round(seq_stage_s / first["engine_wall_s"], 3),
         "overhead_per_stage_s": round(overhead, 3),
         "overhead_inside_task_median_s": round(first["median_inside_s"] or 0.0, 3),
         "overhead_inside_task_max_s": round(first["max_inside_s"] or 0.0, 3),
@@ -195,7 +204,9 @@ settings `{' '.join(SETTINGS)}`, fresh run folders for each peer.
 | of which the engine from first submit to last result | {result['batch_engine_wall_s']} |
 | the same batch again, nothing changed ({result['rerun_tasks_ran']} of {result['rerun_tasks']} tasks ran) | {result['rerun_wall_s']} |
 
-- Speed-up: **{result['speedup']}×** (target ≥ 1.3×); engine time alone {result['speedup_engine_only']}×.
+- Speed-up: **{result['speedup']}×** (target ≥ 1.3×), whole commands against whole commands. Without any
+  process start: the sequential runs spent {result['sequential_stage_s']} s inside their stages, the batch engine
+  {result['batch_engine_wall_s']} s from first submission to last result: {result['speedup_engine_vs_sequential_stages']}×.
 - Engine overhead per stage: **{result['overhead_per_stage_s']} s** (target ≤ 0.5 s) = median time inside a task
   outside its stage {result['overhead_inside_task_median_s']} s (max {result['overhead_inside_task_max_s']} s) + median
   dispatch gap {result['dispatch_gap_median_s']} s. Nothing-changed rerun: {result['rerun_engine_s_per_stage']} s of

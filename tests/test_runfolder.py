@@ -320,3 +320,11 @@ def test_two_concurrent_runs_one_refuses_the_other_completes(tmp_path):
     assert "up to date" in out3 + err3  # the waiting run found the first run's results complete
     assert (out / "dense" / "cloud.ply").stat().st_size > 0
     assert not list(out.glob(".*.tmp")) and not list(out.glob(".*.old")) and not (out / "run.lock").exists()
+
+
+def test_unreadable_lock_file_refuses_with_what_to_do(tmp_path):
+    (tmp_path / "run.lock").write_text("not a lock")
+    t0 = time.monotonic()
+    with pytest.raises(runfolder.RunFolderBusy, match="unreadable run.lock; if no run uses the folder, delete"):
+        runfolder.RunLock(tmp_path).acquire(wait=False)
+    assert time.monotonic() - t0 < 2.0

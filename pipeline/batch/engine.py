@@ -181,10 +181,13 @@ def open_client(opts: BatchOptions):
     threads = max(1, opts.stage_threads)
     n = opts.workers or max(1, (os.cpu_count() or 1) // threads)
     env = {k: str(threads) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    # COLMAP's glog warnings (one per failed bundle-adjustment step) from every worker would bury the
+    # progress table; errors still show, and each case's own log is in <case>/batch.log
+    env.setdefault("GLOG_minloglevel", os.environ.get("GLOG_minloglevel", "2"))
     settings = {
         "distributed.nanny.pre-spawn-environ": env,  # numeric libraries in the workers: the stage threads
         # a worker that dies mid-task (kill -9, OOM) makes its task 'suspicious'; allow the retries
-        "distributed.scheduler.allowed-failures": max(1, opts.retries),
+        "distributed.scheduler.allowed-failures": max(0, opts.retries),
         "distributed.worker.daemon": False,  # stages may start their own processes
         "distributed.admin.tick.limit": "60s",  # a stage holding the GIL is not a stuck worker
     }

@@ -30,7 +30,7 @@ def cohort(tmp_path_factory):
     from pipeline.batch.phantoms import PhantomCohortOptions, make_phantom_cohort
 
     root = tmp_path_factory.mktemp("cohort")
-    make_phantom_cohort(root, PhantomCohortOptions(cases=3, frames=10, width=128, height=96, path_length_mm=6.0, ct="mesh"))
+    make_phantom_cohort(root, PhantomCohortOptions(cases=3, frames=12, width=160, height=128, path_length_mm=6.0, ct="mesh"))
     data = yaml.safe_load((root / "cohort.yaml").read_text())
     for case in data["cases"][1:]:  # one case with CT is enough to exercise ct/register/report-with-CT
         case.pop("ct")
@@ -79,7 +79,7 @@ def test_all_reports_written_and_the_corrupt_case_fails_alone(first_batch):
     rows = {r["case"]: r for r in json.loads(paths["json"].read_text())["cases"]}
     assert rows["broken"]["status"] == "failed" and rows["broken"]["failed_stage"] == "frames"
     assert "broken.mp4" in rows["broken"]["error"]  # the error names the file
-    assert rows["case_00"]["frames_registered"] >= 8 and rows["case_00"]["dense_points"] > 0
+    assert rows["case_00"]["frames_registered"] >= 10 and rows["case_00"]["dense_points"] > 0
     assert rows["case_00"]["registration_success"] is not None and rows["case_00"]["median_error_mm"] is not None
     assert rows["case_01"]["registration_success"] is None  # no CT
     html = paths["html"].read_text()
