@@ -272,8 +272,12 @@ frames:
 # Stage 2: structure from motion.
 sfm:
   # Correspondences: ``sift`` (pycolmap SIFT), ``flow`` (grid corners tracked by DIS optical
-  # flow, keypoints shared across frames) or ``sift+flow`` (both, verified together).
-  matcher: sift+flow
+  # flow, keypoints shared across frames), ``sift+flow`` (both, verified together) or ``auto``
+  # (``sift+flow`` where SIFT is sparse, see ``auto_flow_below_sift_per_kpx``, else ``sift``).
+  matcher: auto
+  # ``auto``: add flow tracks when the keyframes have fewer SIFT features than this per 1000
+  # valid pixels (median over keyframes; measured: real sinus frames 2.8, the demo phantom 25).
+  auto_flow_below_sift_per_kpx: 10.0
   # Fail the stage when fewer than this fraction of keyframes is registered (0..1).
   min_registered_fraction: 0.5
   # Most SIFT features per image.

@@ -4,16 +4,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-MATCHERS = ("sift", "flow", "sift+flow")
+MATCHERS = ("auto", "sift", "flow", "sift+flow")
 
 
 @dataclass
 class SfmConfig:
     """Masked SIFT and optical-flow tracks, pycolmap verification and incremental mapping."""
 
-    matcher: str = "sift+flow"
+    matcher: str = "auto"
     """Correspondences: ``sift`` (pycolmap SIFT), ``flow`` (grid corners tracked by DIS optical
-    flow, keypoints shared across frames) or ``sift+flow`` (both, verified together)."""
+    flow, keypoints shared across frames), ``sift+flow`` (both, verified together) or ``auto``
+    (``sift+flow`` where SIFT is sparse, see ``auto_flow_below_sift_per_kpx``, else ``sift``)."""
+
+    auto_flow_below_sift_per_kpx: float = 10.0
+    """``auto``: add flow tracks when the keyframes have fewer SIFT features than this per 1000
+    valid pixels (median over keyframes; measured: real sinus frames 2.8, the demo phantom 25)."""
 
     min_registered_fraction: float = 0.5
     """Fail the stage when fewer than this fraction of keyframes is registered (0..1)."""

@@ -6,9 +6,11 @@ Matching (``SfmConfig.matcher``):
   ``exhaustive_max_frames`` keyframes) or a sequential window;
 * ``flow``: grid corners tracked by DIS optical flow (:mod:`pipeline.sfm.flow`), shared by all
   pairs of a frame so that COLMAP builds tracks over many frames;
-* ``sift+flow`` (default): both, as one keypoint list per image (SIFT first, then the flow
-  keypoints). The raw matches of every pair are verified together by pycolmap
-  (``verify_matches``), so a flow match counts only where it agrees with the epipolar geometry.
+* ``sift+flow``: both, as one keypoint list per image (SIFT first, then the flow keypoints).
+  The raw matches of every pair are verified together by pycolmap (``verify_matches``), so a
+  flow match counts only where it agrees with the epipolar geometry;
+* ``auto`` (default): ``sift+flow`` where SIFT is sparse (real mucosa), ``sift`` where it is
+  plentiful (the textured phantom, where flow matches are less exact than SIFT's).
 
 The calibrated PINHOLE camera of the frames stage is shared by all images (``CameraMode.SINGLE``,
 prior focal length set) and kept fixed in bundle adjustment by default (self-calibration drifts
@@ -177,6 +179,26 @@ def _read_gray_and_masks(frames_dir: Path, names: list[str]) -> tuple[list[np.nd
     return grays, masks
 
 
+def _sift_density(db_path: Path, frames_dir: Path, names: list[str], pycolmap) -> float:
+    """Median number of SIFT features per 1000 valid (mask) pixels over the keyframes."""
+    import cv2
+
+    db = pycolmap.Database.open(db_path)
+    try:
+        counts = {img.name: db.num_keypoints_for_image(img.image_id) for img in db.read_all_images()}
+    finally:
+        db.close()
+    dens = []
+    for n in names:
+        m = cv2.imread(str(frames_dir / "masks" / n), cv2.IMREAD_GRAYSCALE)
+        valid = int((m > 127).sum()) if m is not None else 0
+        if valid == 0:
+            g = cv2.imread(str(frames_dir / "images" / n), cv2.IMREAD_GRAYSCALE)
+            valid = g.size if g is not None else 1
+        dens.append(1000.0 * counts.get(n, 0) / valid)
+    return float(np.median(dens)) if dens else 0.0
+
+
 def _add_flow_matches(db, cfg: SfmConfig, tracks: flow_tracks.FlowTracks, ids: list[int], pairs: set[tuple[int, int]],
                       use_sift: bool) -> dict:
     """Append the flow keypoints after each image's SIFT keypoints and their matches to each pair."""
@@ -285,7 +307,7 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
     work.mkdir(parents=True)
     db_path = work / "database.db"
     mask_dir = _prepare_masks(frames_dir, names, work)
-    use_sift = "sift" in cfg.matcher
+    use_sift = cfg.matcher != "flow"
     use_flow = "flow" in cfg.matcher
 
     reader = pycolmap.ImageReaderOptions()
@@ -311,6 +333,13 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
         pycolmap.import_images(db_path, frames_dir / "images", camera_mode=pycolmap.CameraMode.SINGLE,
                                image_names=names, options=reader)
     timings["extract_s"] = time.perf_counter() - t0
+    sift_density = _sift_density(db_path, frames_dir, names, pycolmap) if use_sift else None
+    if cfg.matcher == "auto":
+        # flow tracks where SIFT is sparse (real mucosa ~3 per 1000 valid px at 640x360), SIFT alone
+        # where it is plentiful (the demo phantom ~25): there the flow adds matches less exact than SIFT
+        use_flow = sift_density < cfg.auto_flow_below_sift_per_kpx
+        log.info("sfm: %.1f SIFT features per 1000 valid pixels: %s", sift_density,
+                 "adding optical-flow tracks" if use_flow else "SIFT alone")
     db = pycolmap.Database.open(db_path)
     try:
         name_to_id = {img.name: img.image_id for img in db.read_all_images()}
@@ -387,7 +416,8 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
             inlier_per_image[n] += k
             best_pair[n] = max(best_pair[n], k)
     log.info("sfm: %d image pairs with >= %d inlier matches (%d inlier matches)", good_pairs, cfg.min_num_matches, total_inliers)
-    what = {"sift": "SIFT features", "flow": "flow-track features", "sift+flow": "features (SIFT + flow tracks)"}[cfg.matcher]
+    used = "flow" if not use_sift else ("sift+flow" if use_flow else "sift")
+    what = {"sift": "SIFT features", "flow": "flow-track features", "sift+flow": "features (SIFT + flow tracks)"}[used]
     if good_pairs == 0:
         raise StageFailed(
             "sfm",
@@ -484,7 +514,7 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
         "num_verified_pairs_tried": len(pairs),
         "num_matched_pairs": good_pairs,
         "num_inlier_matches": total_inliers,
-        "matching": {"matcher": cfg.matcher, **match_stats},
+        "matching": {"matcher": cfg.matcher, "used": used, "sift_per_1000_valid_px": sift_density, **match_stats},
         "camera": {"model": cam.model_name, "params": list(map(float, cam.params))},
         "fragments": fragments,
         "dropped": {Path(k).stem: v for k, v in dropped.items()},

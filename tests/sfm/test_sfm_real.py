@@ -31,6 +31,7 @@ def test_real_clip_that_sift_splits_holds_together_in_one_model(tmp_path):
     assert len(fr.names) == 64  # every frame is needed for overlap: none thinned away
     res = sfm(SfmConfig(), frames_dir=tmp_path / "frames", out_dir=tmp_path / "sfm")
     summary = json.loads(res.summary_path.read_text(encoding="utf-8"))
+    assert summary["matching"]["used"] == "sift+flow"  # ~3 SIFT features per 1000 valid px: flow tracks added
     assert res.registered >= 62, summary["model_sizes"]  # measured: 64 of 64 in one model
     assert summary["mean_track_length"] >= 5.0  # flow tracks span many frames (SIFT alone: ~7.7 on 48 frames)
     cams = json.loads(res.cameras_path.read_text(encoding="utf-8"))

@@ -36,6 +36,8 @@ def test_sfm_on_phantom_recovers_the_path_with_fixed_intrinsics(phantom_frames):
     root = phantom_frames
     res = sfm(SfmConfig(), frames_dir=root / "frames", out_dir=root / "sfm")
     assert res.registered == res.total == 16 and res.dropped == {}
+    # SIFT is plentiful on the phantom (~20 per 1000 valid px): ``auto`` matches with SIFT alone
+    assert json.loads(res.summary_path.read_text(encoding="utf-8"))["matching"]["used"] == "sift"
     gt = load_ground_truth(root / "ph")
     T, rms, n = centre_alignment(root / "sfm", gt)
     assert n == 16
@@ -110,7 +112,9 @@ def test_a_broken_track_gives_fragments_with_their_own_files(phantom_frames, tmp
         shutil.copyfile(p, fdir / "images" / f"{200 + k:05d}.png")
         shutil.copyfile(other / "frames" / "masks" / p.name, fdir / "masks" / f"{200 + k:05d}.png")
     total = 16 + len(second)
-    res = sfm(SfmConfig(min_registered_fraction=0.9), frames_dir=fdir, out_dir=tmp_path / "sfm")
+    # with flow tracks forced on: flow across the cut is smooth and passes the forward-backward
+    # check and geometric verification; the patch-correlation check must end the tracks there
+    res = sfm(SfmConfig(min_registered_fraction=0.9, matcher="sift+flow"), frames_dir=fdir, out_dir=tmp_path / "sfm")
     summary = json.loads(res.summary_path.read_text(encoding="utf-8"))
     frags = summary["fragments"]
     assert [f["registered"] for f in frags] == [16, len(second)]
@@ -128,5 +132,5 @@ def test_a_broken_track_gives_fragments_with_their_own_files(phantom_frames, tmp
     assert all("fragment 1" in res.dropped[n] for n in frags[1]["frames"])
     # a fragment below min_fragment_frames is not kept, and the fraction counts kept fragments only
     with pytest.raises(StageFailed, match=f"registered 16 of {total}"):
-        sfm(SfmConfig(min_registered_fraction=0.9, min_fragment_frames=len(second) + 1), frames_dir=fdir,
+        sfm(SfmConfig(min_registered_fraction=0.9, min_fragment_frames=len(second) + 1, matcher="sift+flow"), frames_dir=fdir,
             out_dir=tmp_path / "sfm2")
