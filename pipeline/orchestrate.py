@@ -104,9 +104,15 @@ def _register(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
 
     prior = rf.stage_dir("tracker") / "prior.json"  # written only for a trusted tracker with T_ct_from_tracker
     cams = rf.stage_dir("sfm") / "cameras.json"  # SfM camera centres: camera search and free-space checks
+    rcfg = cfg.register
+    use_prior = inp.tracker is not None and prior.is_file()
+    if use_prior:  # the search stays within the tolerance the tracker's stated accuracy gives
+        tol = read_json(prior)["tolerance"]
+        rcfg = dataclasses.replace(rcfg, init_tolerance_mm=tol["translation_mm"], init_tolerance_deg=tol["rotation_deg"],
+                                   init_tolerance_scale=tol["scale_ratio"])
     return register.run(
-        cfg.register, cloud=rf.stage_dir("dense") / "cloud.ply", ct_mesh=rf.stage_dir("ct") / "ct_mesh.ply", out_dir=out,
-        init=prior if inp.tracker is not None and prior.is_file() else None,
+        rcfg, cloud=rf.stage_dir("dense") / "cloud.ply", ct_mesh=rf.stage_dir("ct") / "ct_mesh.ply", out_dir=out,
+        init=prior if use_prior else None,
         cameras=cams if cams.is_file() else None,
     )
 
