@@ -104,6 +104,10 @@ phantom:
     jitter_mm: 0.02
     # Standard deviation of the per-frame rotation jitter, degrees.
     jitter_deg: 0.15
+    # Design the path through the enclosed air of the mesh (max-clearance route from the first mesh
+    # file's end, :func:`pipeline.phantom.nasal.air_path`) instead of its centreline: for meshes that
+    # are not tubes (the nasal patches). Keeps ``min_clearance_mm`` (at least 1 mm).
+    air_path: false
     # Shrink the lateral offsets until every camera centre is at least this far from the wall
     # (besides 40 % of the local radius), mm; the nasal preset uses 1.5.
     min_clearance_mm: 0.0

@@ -111,6 +111,10 @@ class PathConfig:
     """Standard deviation of the per-frame position jitter (hand tremor), mm."""
     jitter_deg: float = 0.15
     """Standard deviation of the per-frame rotation jitter, degrees."""
+    air_path: bool = False
+    """Design the path through the enclosed air of the mesh (max-clearance route from the first mesh
+    file's end, :func:`pipeline.phantom.nasal.air_path`) instead of its centreline: for meshes that
+    are not tubes (the nasal patches). Keeps ``min_clearance_mm`` (at least 1 mm)."""
     min_clearance_mm: float = 0.0
     """Shrink the lateral offsets until every camera centre is at least this far from the wall
     (besides 40 % of the local radius), mm; the nasal preset uses 1.5."""

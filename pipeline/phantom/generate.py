@@ -96,6 +96,11 @@ def run(cfg: PhantomConfig, *, out_dir: Path, mesh: list[Path] | None = None, me
         airway = make_airway(cfg.airway, cfg.seed)
     else:
         raise InputError(f"phantom.anatomy {cfg.anatomy!r} unknown; use 'airway' or 'nasal'")
+    if cfg.path.air_path:
+        from pipeline.phantom.nasal import air_path
+
+        airway.centerline_mm = air_path(airway.vertices_mm, airway.faces, airway.centerline_mm[0],
+                                        min_clearance_mm=max(cfg.path.min_clearance_mm, 1.0), voxel_mm=0.6)
     intr = make_intrinsics(ecfg)
     poses = camera_path(airway, cfg.path, ecfg.frames, cfg.seed)
     texture = MucosaTexture(cfg.texture, cfg.seed)

@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.ndimage import gaussian_filter, gaussian_filter1d, map_coordinates
 
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, InputError
 from pipeline.log import get_logger
 from pipeline.phantom.anatomy import Airway, _Closest, _resample_polyline
 from pipeline.phantom.config import NasalConfig
@@ -224,3 +224,84 @@ def nominal_meatus_width_mm(cfg: NasalConfig) -> float:
     return float(min(gaps))
 
 
+
+
+def air_path(vertices: np.ndarray, faces: np.ndarray, start_near: np.ndarray, *, min_clearance_mm: float = 1.5,
+             voxel_mm: float = 1.0, enclosed_fraction: float = 0.6) -> np.ndarray:
+    """A camera path (M,3) mm through the air enclosed by a surface that is not a tube (nasal patches).
+
+    The air is sampled on a ``voxel_mm`` grid: a sample counts as enclosed air when at least
+    ``enclosed_fraction`` of 26 rays from it hit the surface (an open patch set has gaps) and it is
+    at least ``min_clearance_mm`` from the surface. The path starts at the air sample nearest to
+    ``start_near`` and ends at the enclosed air sample geodesically farthest from it; between them
+    it follows the route that favours clearance (Dijkstra, edge cost = length x (1 + (2 mm /
+    clearance)^2)), smoothed and pushed back to ``min_clearance_mm``.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components, dijkstra
+
+    from pipeline._o3d import o3d
+
+    off = vertices.mean(0)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor((vertices - off).astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+    lo, hi = vertices.min(0), vertices.max(0)
+    axes = [np.arange(lo[k], hi[k] + voxel_mm, voxel_mm) for k in range(3)]
+    shape = tuple(len(a) for a in axes)
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    clear = scene.compute_distance(o3d.core.Tensor((grid - off).astype(np.float32))).numpy().astype(np.float64)
+    cand = np.nonzero(clear >= min_clearance_mm)[0]
+    dirs = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)], float)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    hits = np.zeros(len(cand))
+    for d in dirs:
+        rays = np.concatenate([grid[cand] - off, np.broadcast_to(d, (len(cand), 3))], 1).astype(np.float32)
+        hits += np.isfinite(scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy())
+    air = cand[hits >= enclosed_fraction * len(dirs)]
+    if len(air) < 10:
+        raise InputError("no enclosed air with the required clearance inside the mesh; cannot design a camera path")
+    index = -np.ones(len(grid), np.int64)
+    index[air] = np.arange(len(air))
+    ijk = np.stack(np.unravel_index(air, shape), 1)
+    rows, cols, w = [], [], []
+    for step in [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, -1, 0), (1, 0, 1), (1, 0, -1), (0, 1, 1), (0, 1, -1)]:
+        nb = ijk + step
+        ok = ((nb >= 0) & (nb < shape)).all(1)
+        j = np.full(len(air), -1)
+        j[ok] = index[np.ravel_multi_index(nb[ok].T, shape)]
+        ok &= j >= 0
+        length = voxel_mm * np.linalg.norm(step)
+        c = 0.5 * (clear[air[ok]] + clear[air[j[ok]]])
+        rows.append(np.nonzero(ok)[0])
+        cols.append(j[ok])
+        w.append(length * (1.0 + (2.0 / c) ** 2))
+    n = len(air)
+    G = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
+    G = G + G.T
+    s = int(np.argmin(np.linalg.norm(grid[air] - start_near, axis=1)))
+    _, lab = connected_components(G, directed=False)
+    dist, pred = dijkstra(G, indices=s, return_predecessors=True)
+    reach = np.isfinite(dist) & (lab == lab[s])
+    # farthest by path length along the route (the weighted distance prefers wide passages)
+    e = int(np.argmax(np.where(reach, dist, -1)))
+    chain = [e]
+    while chain[-1] != s:
+        chain.append(int(pred[chain[-1]]))
+    pts = grid[air[np.array(chain[::-1])]]
+    pts = _resample_polyline(gaussian_filter1d(_resample_polyline(pts, 0.5), 6.0, axis=0, mode="nearest"), 0.5)
+    if np.linalg.norm(np.diff(pts, axis=0), axis=1).sum() < 10.0:
+        raise InputError("the enclosed air route is shorter than 10 mm; cannot design a camera path")
+    cl = _Closest(vertices, faces)
+    return _clear_path(pts, cl if np.median(cl.query(pts)[2]) > 0 else _Flipped(cl), min_clearance_mm)
+
+
+class _Flipped:
+    """A :class:`_Closest` with the sign (and normals) reversed (for meshes oriented outwards)."""
+
+    def __init__(self, cl: _Closest):
+        self.cl = cl
+        self.face_normals = -cl.face_normals
+
+    def query(self, p):
+        cp, fid, sd = self.cl.query(p)
+        return cp, fid, -sd

@@ -93,3 +93,17 @@ def test_nasal_phantom_ct_iso_surface_is_the_wall(tmp_path):
     cfg.write_video = False
     run(cfg, out_dir=tmp_path / "nasal")
     _check_iso_surface(tmp_path / "nasal")
+
+
+def test_air_path_through_a_mesh_that_is_not_a_tube(cavity):
+    """The max-clearance route through the enclosed air (used for the open nasal patches) keeps its
+    clearance and runs from the start deep into the cavity."""
+    from pipeline.phantom.anatomy import _Closest
+    from pipeline.phantom.nasal import air_path
+
+    start = cavity.centerline_mm[0]
+    p = air_path(cavity.vertices_mm, cavity.faces, start, min_clearance_mm=1.5, voxel_mm=1.0)
+    sd = _Closest(cavity.vertices_mm, cavity.faces).query(p)[2]
+    assert sd.min() >= 1.4, f"path {sd.min():.2f} mm from the wall"
+    assert np.linalg.norm(p[0] - start) < 3.0
+    assert np.linalg.norm(p[-1] - start) > 30.0
