@@ -231,9 +231,10 @@ frames:
   # ``max_view_change`` between neighbouring keyframes logs a warning (the SfM track may break).
   max_frames: 200
   # Drop a frame whose view moved less than this fraction of the image width since the last
-  # kept frame (median optical flow inside the field of view, accumulated over frames): an almost
-  # stationary scope adds nothing, while a moving one keeps every frame needed for overlap.
-  min_view_change: 0.0005
+  # kept frame (median optical flow inside the field of view, accumulated over frames): a frozen
+  # or stationary scope adds nothing, while a moving one keeps every frame needed for overlap
+  # (measured: consecutive real sinus frames at 30 fps move >= 0.0004 of the width).
+  min_view_change: 0.0002
   # Largest view change (fraction of the image width) between neighbouring keyframes that
   # sequential matching is expected to bridge; ``max_frames`` that forces larger gaps warns.
   max_view_change: 0.12

@@ -14,10 +14,11 @@ class FramesConfig:
     this only caps a long video, and a cap that leaves a view change above
     ``max_view_change`` between neighbouring keyframes logs a warning (the SfM track may break)."""
 
-    min_view_change: float = 0.0005
+    min_view_change: float = 0.0002
     """Drop a frame whose view moved less than this fraction of the image width since the last
-    kept frame (median optical flow inside the field of view, accumulated over frames): an almost
-    stationary scope adds nothing, while a moving one keeps every frame needed for overlap."""
+    kept frame (median optical flow inside the field of view, accumulated over frames): a frozen
+    or stationary scope adds nothing, while a moving one keeps every frame needed for overlap
+    (measured: consecutive real sinus frames at 30 fps move >= 0.0004 of the width)."""
 
     max_view_change: float = 0.12
     """Largest view change (fraction of the image width) between neighbouring keyframes that

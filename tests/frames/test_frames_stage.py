@@ -233,7 +233,7 @@ def test_view_change_measures_the_image_motion_and_flags_a_jump():
 def test_keyframes_follow_the_view_change_and_a_cap_that_breaks_overlap_warns(tmp_path, caplog):
     n = 40
     change = np.full(n, 0.02)
-    change[10:20] = 0.0001  # the scope stops: these frames add nothing
+    change[10:20] = 0.00002  # the scope stops (a frozen picture): these frames add nothing
     change[30:] = 0.09  # the view turns fast: every frame is needed
     cfg = FramesConfig(max_frames=0, min_sharpness_ratio=0.0, min_motion_px=0.0)
     keep, dropped = select_keyframes(np.full(n, 1.0), np.full(n, 1.0), cfg, change)
