@@ -206,6 +206,8 @@ def main() -> int:
                 run("o3d_fpfh", lambda: _o3d_fpfh(v, s_true))
                 run("o3d_icp", lambda: _o3d_icp(v))
             rows.append(row)
+            if args.json:  # written after every view: an interrupted run keeps what it measured
+                args.json.write_text(json.dumps({"partial": True, "rows": all_rows + rows}, indent=1), encoding="utf-8")
             a = row["auto"]
             print(f"{name} {i:3d} area {v.area_mm2:6.0f} eig {v.eig_ratio:.4f} obs {int(v.observable)} | auto err {a['err_mm']:7.2f} "
                   f"succ {int(a['success'])} {a['time_s']:5.1f}s" + (f" | prior err {row['prior']['err_mm']:7.2f} succ "
