@@ -428,6 +428,10 @@ dense:
   num_refine_hypotheses: 8
   # Half-width of the refinement sweep in coarse inverse-depth steps.
   refine_range_steps: 2.0
+  # Refinement sweeps: after the first, a pixel whose best hypothesis lies on the edge of its
+  # range (the coarse answer was more than ``refine_range_steps`` off) is swept again around it,
+  # up to this many sweeps in all; a pixel still on the edge is rejected as before.
+  refine_passes: 2
   # Source views per reference view (chosen by co-visibility and baseline).
   num_sources: 4
   # Of the source views, this many are the widest-baseline views that still share a quarter
@@ -443,6 +447,10 @@ dense:
   min_tri_angle_deg: 1.0
   # Widen the sparse-point inverse-depth range of each view by this fraction on each side.
   depth_margin: 0.3
+  # Median filter of each depth map before the consistency check (0 = off, 3 or 5 pixels):
+  # takes the matching noise of low-texture tissue out of the depths (an isolated depth whose
+  # window is mostly empty becomes empty); the check's tolerances stay as they are.
+  depth_median_px: 5
   # Drop depths whose aggregated NCC is below this (0..1).
   min_ncc: 0.5
   # Drop pixels whose grey standard deviation in the NCC window is below this (0..255).

@@ -185,6 +185,81 @@ def bench_poisson(phantom: Path, sfm_dir: Path, dense_dir: Path, repeat: int = 3
     return out
 
 
+def _dense_config(overrides: list[str]):
+    import dataclasses
+
+    from pipeline.dense import DenseConfig
+
+    cfg = DenseConfig()
+    for kv in overrides:
+        k, v = kv.split("=", 1)
+        cfg = dataclasses.replace(cfg, **{k: type(getattr(cfg, k))(v)})
+    return cfg
+
+
+def bench_sinus(data: Path, work: Path, overrides: list[str]) -> dict:
+    """Real frames (``sinus-seq35``): frames at 480 px, sfm, dense; accepted depth per keyframe, points."""
+    import numpy as np
+
+    from pipeline.dense import run as dense
+    from pipeline.frames import FramesConfig
+    from pipeline.frames import run as frames
+    from pipeline.io_utils import read_json
+    from pipeline.sfm import SfmConfig
+    from pipeline.sfm import run as sfm
+
+    work.mkdir(parents=True, exist_ok=True)
+    if not (work / "sfm" / "sfm.json").is_file():
+        fx, fy, cx, cy = (float(v) for v in (data / "camera_intrinsics_per_view").read_text(encoding="utf-8").split()[:4])
+        calib = work / "calib.yaml"
+        calib.write_text(f"model: PINHOLE\nwidth: 1920\nheight: 1080\nfx: {fx}\nfy: {fy}\ncx: {cx}\ncy: {cy}\ndist: []\n",
+                         encoding="utf-8")
+        frames(FramesConfig(max_size_px=480), source=data, intrinsics=calib, out_dir=work / "frames",
+               mask=data / "undistorted_mask.bmp")
+        sfm(SfmConfig(), frames_dir=work / "frames", out_dir=work / "sfm")
+    t0 = time.perf_counter()
+    dense(_dense_config(overrides), frames_dir=work / "frames", sfm_dir=work / "sfm", out_dir=work / "dense")
+    d = read_json(work / "dense" / "dense.json")
+    valid = [v["valid"] / v["valid_fov"] for v in d["views"] if v.get("valid_fov")]
+    return {"bench": "dense_sinus", "overrides": overrides, "num_points": d["num_points"],
+            "num_fused_pixels": d["num_fused_points"], "dense_time_s": time.perf_counter() - t0,
+            **{k: d[k] for k in d if k.startswith("accepted_fraction")},
+            "photometric_valid_fraction_median": float(np.median(valid)), "registered": read_json(work / "sfm" / "sfm.json")["registered"],
+            "targets": {"accepted_fraction_median": 0.5, "num_points": 100000}}
+
+
+def bench_memory(work: Path, n: int, overrides: list[str]) -> dict:
+    """Peak RSS of the dense stage on an ``n``-frame phantom (every frame kept), on the true path.
+
+    The model is made from the phantom's truth (``tests/dense/colmap_workspace.py``) so that SfM
+    time does not limit the sizes measured; run one size per process (ru_maxrss is per process).
+    """
+    import resource
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from tests.conftest import make_small_phantom
+    from tests.dense.colmap_workspace import make_workspace
+
+    from pipeline.dense import run as dense
+    from pipeline.frames import FramesConfig
+    from pipeline.frames import run as frames
+
+    root = work / f"memory_{n}"
+    if not (root / "sfm" / "model").exists():
+        make_small_phantom(root / "ph", seed=3, frames=n, path_length_mm=30.0)
+        frames(FramesConfig(max_frames=0), source=root / "ph" / "frames", intrinsics=root / "ph" / "intrinsics.yaml",
+               out_dir=root / "frames", mask=root / "ph" / "mask.png")
+        ws = make_workspace(root / "ph", root / "frames", root / "ws", depth_maps=False)
+        (root / "sfm").mkdir(parents=True, exist_ok=True)
+        (root / "sfm" / "model").symlink_to(ws / "sparse" / "0")
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    t0 = time.perf_counter()
+    res = dense(_dense_config(overrides), frames_dir=root / "frames", sfm_dir=root / "sfm", out_dir=root / "dense")
+    return {"bench": "dense_memory", "frames": len(list((root / "frames" / "images").glob("*.png"))), "overrides": overrides,
+            "points": res.num_points, "dense_time_s": time.perf_counter() - t0, "maxrss_before_dense_mb": rss0,
+            "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--phantom", type=Path, default=None, help="existing phantom folder (default: generate one)")
@@ -193,7 +268,15 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=1, help="dense runs per preset (median time reported)")
     ap.add_argument("--frames", type=int, default=60, help="frames of a generated phantom")
     ap.add_argument("--peers", action="store_true", help="also time kornia / pymeshlab against the stage's own code")
+    ap.add_argument("--sinus", type=Path, default=None, metavar="DIR",
+                    help="instead: accepted depth and points on real frames (../shared/data/sinus-seq35)")
+    ap.add_argument("--memory", type=int, default=0, metavar="N", help="instead: peak memory on an N-frame phantom")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="dense config override (repeatable)")
     args = ap.parse_args(argv)
+    if args.sinus is not None or args.memory:
+        line = bench_sinus(args.sinus, args.work, args.set) if args.sinus is not None else bench_memory(args.work, args.memory, args.set)
+        print(json.dumps({**line, **versions()}), flush=True)
+        return 0
 
     from pipeline.dense import DenseConfig
     from pipeline.dense import run as dense

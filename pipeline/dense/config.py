@@ -31,6 +31,11 @@ class DenseConfig:
     refine_range_steps: float = 2.0
     """Half-width of the refinement sweep in coarse inverse-depth steps."""
 
+    refine_passes: int = 2
+    """Refinement sweeps: after the first, a pixel whose best hypothesis lies on the edge of its
+    range (the coarse answer was more than ``refine_range_steps`` off) is swept again around it,
+    up to this many sweeps in all; a pixel still on the edge is rejected as before."""
+
     num_sources: int = 4
     """Source views per reference view (chosen by co-visibility and baseline)."""
 
@@ -52,6 +57,11 @@ class DenseConfig:
 
     depth_margin: float = 0.3
     """Widen the sparse-point inverse-depth range of each view by this fraction on each side."""
+
+    depth_median_px: int = 5
+    """Median filter of each depth map before the consistency check (0 = off, 3 or 5 pixels):
+    takes the matching noise of low-texture tissue out of the depths (an isolated depth whose
+    window is mostly empty becomes empty); the check's tolerances stay as they are."""
 
     min_ncc: float = 0.5
     """Drop depths whose aggregated NCC is below this (0..1)."""

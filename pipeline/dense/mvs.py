@@ -226,6 +226,7 @@ class PlaneSweep:
         refine_steps: float,
         min_ncc: float,
         min_texture: float,
+        refine_passes: int = 1,
     ) -> DepthMap:
         """Depth map of view ``r`` from ``sources`` within [depth_min, depth_max]."""
         inv_lo, inv_hi = 1.0 / depth_max, 1.0 / depth_min
@@ -245,11 +246,24 @@ class PlaneSweep:
         if num_refine > 1:
             offs = torch.linspace(-refine_steps, refine_steps, num_refine, device=self.device) * step
             rstep = float(offs[1] - offs[0])
-            invd_r = (inv[None] + offs.view(-1, 1, 1)).clamp_min(inv_lo * 0.5)
-            score_r = self.fine.aggregate(r, sources, invd_r, self.num_best)
-            frac_r, best, idx_r = winner(score_r)
-            inv = (inv - refine_steps * step + frac_r * rstep).clamp_min(inv_lo * 0.5)
-            at_edge |= (idx_r == 0) | (idx_r == num_refine - 1)
+            redge = None
+            for p in range(max(1, refine_passes)):
+                invd_r = (inv[None] + offs.view(-1, 1, 1)).clamp_min(inv_lo * 0.5)
+                score_r = self.fine.aggregate(r, sources, invd_r, self.num_best)
+                frac_r, best_p, idx_r = winner(score_r)
+                inv_p = (inv - refine_steps * step + frac_r * rstep).clamp_min(inv_lo * 0.5)
+                edge_p = (idx_r == 0) | (idx_r == num_refine - 1)
+                if redge is None:
+                    inv, best, redge = inv_p, best_p, edge_p
+                else:
+                    # a pixel whose best lay on the edge of its refinement range (the coarse answer was
+                    # off by more than refine_steps) is swept again around that edge; the others keep theirs
+                    inv = torch.where(redge, inv_p, inv)
+                    best = torch.where(redge, best_p, best)
+                    redge = redge & edge_p
+                if not bool((redge & ~at_edge).any()):
+                    break
+            at_edge |= redge
         _, _, varI = self.fine.ref_stats(r)
         ok = (best >= min_ncc) & ~at_edge & self.fine.tensors(r)[1] & (varI[0] >= min_texture**2)
         depth = torch.where(ok, 1.0 / inv, torch.zeros_like(inv))

@@ -47,6 +47,8 @@ def resolve(cfg: DenseConfig) -> DenseConfig:
         raise ConfigError(f"dense.preset {cfg.preset!r} unknown; use one of {', '.join(PRESETS)}")
     if cfg.backend not in ("auto", "colmap", "torch"):
         raise ConfigError(f"dense.backend {cfg.backend!r} unknown; use auto, colmap or torch")
+    if cfg.depth_median_px not in (0, 3, 5):
+        raise ConfigError(f"dense.depth_median_px {cfg.depth_median_px}: use 0 (off), 3 or 5")
     if cfg.num_hypotheses < 3:
         raise ConfigError("dense.num_hypotheses must be at least 3")
     # a preset changes only the fields still at their defaults: explicit settings win
@@ -114,7 +116,10 @@ def torch_depth_and_fuse(cfg: DenseConfig, model_dir: Path, timings: dict, *, ou
                 cfg.refine_range_steps,
                 cfg.min_ncc,
                 cfg.min_texture,
+                cfg.refine_passes,
             )
+            if cfg.depth_median_px in (3, 5):
+                dm.depth = median_filtered(dm.depth, cfg.depth_median_px)
             depths.put(r, dm.depth)
             depth_sample.append(dm.depth[dm.depth > 0][::8].cpu().numpy())
             per_view.append(
@@ -153,6 +158,16 @@ def torch_depth_and_fuse(cfg: DenseConfig, model_dir: Path, timings: dict, *, ou
         stats["num_fused_raw"] = sink.num_added
     add_acceptance(per_view, fused)
     return fused, model, stats
+
+
+def median_filtered(depth, k: int):
+    """``k`` x ``k`` median of a depth map (0 = none), kept only where the map had a depth."""
+    import cv2
+    import torch
+
+    d = depth.detach().cpu().numpy().astype(np.float32)
+    m = cv2.medianBlur(d, k)  # empty neighbours count as 0: a mostly empty window empties the pixel
+    return torch.from_numpy(np.where(d > 0, m, 0).astype(np.float32)).to(depth.device)
 
 
 def add_acceptance(per_view: list[dict], fused) -> None:

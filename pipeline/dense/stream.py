@@ -70,7 +70,7 @@ class VoxelAccumulator:
     points, which keeps the cost of a merge (a sort) amortised.
     """
 
-    def __init__(self, voxel: float, buffer: int = 2_000_000):
+    def __init__(self, voxel: float, buffer: int = 500_000):
         if not voxel > 0:
             raise ValueError("voxel must be > 0")
         self.voxel = float(voxel)

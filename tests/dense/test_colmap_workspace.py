@@ -60,7 +60,9 @@ def test_run_on_depth_maps_skips_sfm_and_fuses_an_accurate_cloud(workspace, smal
     from pipeline.orchestrate import Inputs, run_pipeline
 
     out = tmp_path / "run"
-    res = run_pipeline(Config(), Inputs(), out, colmap=workspace)
+    cfg = Config()
+    cfg.report.png_views = 1  # one rendering of the cloud is enough here (the report tests cover the rest)
+    res = run_pipeline(cfg, Inputs(), out, colmap=workspace)
     assert res.ran == ["sfm", "dense", "report"]  # no frames stage, no SfM: the model is imported
     sfm = json.loads((out / "sfm" / "sfm.json").read_text(encoding="utf-8"))
     assert sfm["source"] == "colmap_workspace" and sfm["registered"] == 20
@@ -91,7 +93,7 @@ def test_run_on_depth_maps_skips_sfm_and_fuses_an_accurate_cloud(workspace, smal
                          ("cloud_confidence.png", "agreeing depth maps per point")):
         assert (out / "report" / png).stat().st_size > 1000 and caption in page
     # the rerun is skipped: the workspace is an input whose hash is recorded
-    again = run_pipeline(Config(), Inputs(), out, colmap=workspace)
+    again = run_pipeline(cfg, Inputs(), out, colmap=workspace)
     assert again.ran == []
 
 

@@ -115,3 +115,35 @@ def test_fast_preset_keeps_explicit_settings():
 
     fast = resolve(DenseConfig(preset="fast", num_hypotheses=48))
     assert fast.num_hypotheses == 48 and fast.max_image_size_px == 160
+
+
+def test_median_filter_replaces_spikes_keeps_holes_and_empties_isolated_depths():
+    from pipeline.dense.stage import median_filtered
+
+    rng = np.random.default_rng(3)
+    d = np.full((40, 50), 2.0, np.float32)
+    spikes = rng.random(d.shape) < 0.05
+    d[spikes] = 3.0
+    d[10:20, 10:20] = 0  # a hole
+    d[30:40, 30:50] = 0
+    d[35, 40] = 2.0  # an isolated depth in an empty region
+    out = median_filtered(torch.from_numpy(d), 5).numpy()
+    assert np.all(out[d == 0] == 0)  # never invents depth
+    inner = np.zeros_like(spikes)
+    inner[2:-2, 2:-2] = True
+    far = inner & (d > 0) & (np.abs(np.arange(40)[:, None] - 15) > 8) & (np.arange(40)[:, None] < 26)
+    assert np.all(out[far] == 2.0)  # spikes away from holes are gone
+    assert out[35, 40] == 0
+
+
+def test_more_refinement_passes_recover_pixels_whose_coarse_answer_was_off(plane_scene):
+    model, depths = plane_scene((0, 0, 0), (0.12, 0, 0), (-0.12, 0, 0), (0, 0.12, 0), n=(0.25, 0.0, 1.0))
+    sw = PlaneSweep(model, CPU, window=5, num_best=2)
+    with torch.inference_mode():
+        # a narrow refinement range (+-0.5 coarse steps) misses wherever the coarse answer is a step off
+        one = sw.depth(0, [1, 2, 3], 1.0, 5.0, 16, 4, 0.5, 0.5, 1.0, refine_passes=1).depth.numpy()
+        three = sw.depth(0, [1, 2, 3], 1.0, 5.0, 16, 4, 0.5, 0.5, 1.0, refine_passes=3).depth.numpy()
+    assert (three > 0).mean() > (one > 0).mean() + 0.05
+    ok = three > 0
+    rel = np.abs(three[ok] - depths[0][ok]) / depths[0][ok]
+    assert np.median(rel) < 0.01
