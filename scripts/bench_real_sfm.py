@@ -48,7 +48,8 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "sift-dsp-affine": ("SIFT with domain-size pooling + affine shape, all pairs",
                         {"matcher": "sift", "sift_domain_size_pooling": True, "sift_affine_shape": True}),
     "flow": ("optical-flow tracks only (DIS, shared grid keypoints)", {"matcher": "flow"}),
-    "default": ("SIFT all pairs + optical-flow tracks (the default)", {}),
+    "default": ("the defaults: matcher auto, which adds optical-flow tracks to SIFT (all pairs) on sparse-SIFT frames "
+                "such as these", {}),
     "flow-halfres": ("SIFT + flow with DIS at half resolution (medium preset)",
                      {"flow_finest_scale": 1, "flow_preset": "medium"}),
 }
