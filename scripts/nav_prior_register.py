@@ -141,6 +141,7 @@ def main() -> None:
     ap.add_argument("--tolerance-k", type=float, default=3.0,
                     help="prior tolerance = k x (stated accuracy + fit error); the stage uses 3")
     ap.add_argument("--methods", nargs="+", default=None, help="only these registrations (default all)")
+    ap.add_argument("--from-log", type=Path, default=None, help="tabulate the JSON lines of an earlier run instead of running")
     a = ap.parse_args()
     global TOL_K, METHODS
     TOL_K, METHODS = a.tolerance_k, a.methods
@@ -148,7 +149,10 @@ def main() -> None:
 
     setup_logging(-1)
     rows = []
-    for s in a.seeds:
+    if a.from_log:  # the JSON lines a run printed (e.g. one stopped before its last seed)
+        rows = [json.loads(line) for line in a.from_log.read_text().splitlines() if line.startswith("{")]
+        a.seeds = [r["seed"] for r in rows]
+    for s in ([] if a.from_log else a.seeds):
         rows.append(one(s, a.work, a.frames, a.path_mm))
         print(json.dumps(rows[-1]), flush=True)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
