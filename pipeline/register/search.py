@@ -153,6 +153,7 @@ def camera_search(points: np.ndarray, cameras: np.ndarray, target, space: FreeSp
         space: :class:`FreeSpace` of the same mesh.
         cfg: :class:`~pipeline.register.config.RegisterConfig` (the ``search_*`` fields).
         prior: restricts positions, rotations and scales to its tolerance.
+        debug: when a dict, receives the batched-ICP poses and scores (diagnostics, tests).
 
     Returns:
         :class:`SearchResult` with up to ``cfg.search_starts`` distinct hypotheses.
