@@ -113,6 +113,7 @@ def main() -> int:
     cases = yaml.safe_load(manifest.read_text())["cases"]
     stamp = f"{int(time.time())}"
 
+    load = {"before_sequential": os.getloadavg()[0]}  # the machine is shared: record how busy it was
     # peer 1: one `endorecon run` per case, one after another, 2 threads per stage
     seq_root = work / f"seq-{stamp}"
     seq_times, seq_fail = {}, []
@@ -133,7 +134,9 @@ def main() -> int:
     # peer 2: endorecon batch, 2 workers, one thread per stage
     batch_root = work / f"batch-{stamp}"
     bcmd = ["batch", manifest, "--out", batch_root, "--workers", "2", "--stage-threads", "1", "--no-dashboard", "-q", *sets]
+    load["before_batch"] = os.getloadavg()[0]
     batch_wall, bproc = _cli(bcmd)
+    load["after_batch"] = os.getloadavg()[0]
     first = _overheads(batch_root / "cohort.json")
     first_rows = json.loads((batch_root / "cohort.json").read_text())["cases"]
 
@@ -185,6 +188,7 @@ def main() -> int:
         "dense_points_equal": seq_points == batch_points,
         "dense_points": {"sequential": seq_points, "batch": batch_points},
         "targets": {"speedup": 1.3, "overhead_per_stage_s": 0.5},
+        "load_average_1min": {k: round(v, 1) for k, v in load.items()},
         "command": "nice -n 10 .venv/bin/python scripts/bench_batch.py " + " ".join(sys.argv[1:]),
         "note": "2-core machine shared with other engineers' jobs while measured (load varies between peers)",
     }
@@ -213,7 +217,8 @@ settings `{' '.join(SETTINGS)}`, fresh run folders for each peer.
   worker time per (up-to-date) stage, after {result['rerun_startup_s']} s from submission to the first task (the
   fresh workers import the pipeline).
 - Same dense point counts in both peers: {result['dense_points_equal']}.
-- {result['note']}.
+- {result['note']}: 1-minute load average {result['load_average_1min']}. Batch and sequential gain from
+  idle cores only; on a machine already running more threads than cores both get the same share.
 """
     args.out.with_suffix(".md").write_text(md)
     return 0
