@@ -297,7 +297,7 @@ def test_two_concurrent_runs_one_refuses_the_other_completes(tmp_path):
     first); a third with --wait waits and then finds everything done; nothing is corrupted."""
     from tests.conftest import make_small_phantom
 
-    ph = make_small_phantom(tmp_path / "ph", seed=2, frames=10, path_length_mm=5.0, size=(128, 96), video=True)
+    ph = make_small_phantom(tmp_path / "ph", seed=2, frames=12, path_length_mm=6.0, size=(160, 128), video=True)
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "pipeline", "reconstruct", str(ph / "video.mp4"), "--intrinsics",
            str(ph / "intrinsics.yaml"), "--mask", str(ph / "mask.png"), "--out", str(out), "--fast",
