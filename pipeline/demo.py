@@ -15,10 +15,12 @@ HELP = "make a small phantom (video + CT) and run the whole pipeline on it, with
 #: The demo's preset, layered under the user's --config and --set: a small phantom and a fast
 #: dense preset so that the whole run takes a few minutes on two cores.
 DEMO_PRESET: dict = {
-    # a bifurcation and a clearly non-circular, varying cross-section (as real airways have) make
-    # the true pose the unique best fit of the partial, tube-like view that the camera sees
+    # a bifurcation and a clearly non-circular, varying cross-section (as real airways have), and a
+    # path that ends looking at the carina: a view that only slides down a tube is unobservable,
+    # and the registration rightly refuses it (information ratio < register.min_eig_ratio)
     "phantom": {
         "endoscope": {"frames": 40},
+        "path": {"start_mm": 40.0},
         "airway": {"bifurcation": True, "ellipticity": 0.25, "bump_amplitude": 0.1, "radius_variation": 0.2},
     },
 }

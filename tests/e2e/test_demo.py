@@ -16,8 +16,9 @@ import pytest
 
 from tests.e2e.conftest import run_cli
 
-#: a smaller demo so that CI stays within budget (the README's demo uses the full preset)
-SMALL = ["--set", "phantom.endoscope.frames=24"]
+#: the README's demo as it is: a shorter path (fewer frames) sees a view that only slides down the
+#: tube, which the registration must flag, so a smaller demo cannot stand in for it
+SMALL: list[str] = []
 
 
 def _state(run_dir: Path) -> dict:

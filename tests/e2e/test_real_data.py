@@ -44,7 +44,11 @@ def test_real_airway_phantom_registered_from_automatic_init(tmp_path):
     data = shared_path("upper-airway-pd01")
     ph = tmp_path / "phantom"
     mesh = [a for name in ("pharynx", "larynx", "trachea") for a in ("--mesh", data / f"{name}.stl.gz")]
-    proc = run_cli("phantom", "--out", ph, *mesh, "--units", "cm", "--frames", "40", timeout=600)
+    # 45 mm in, the view takes in the larynx: on the default path (10 mm in, pharynx only) the
+    # verdict's predicted deformation error sits on its 0.8 mm limit (0.795-0.801 mm over reruns,
+    # flipping with the dense stage's last-bit jitter), which would make this test a coin toss
+    proc = run_cli("phantom", "--out", ph, *mesh, "--units", "cm", "--frames", "40",
+                   "--set", "phantom.path.start_mm=45", timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = tmp_path / "run"
     proc = run_cli("run", ph / "video.mp4", "--intrinsics", ph / "intrinsics.yaml", "--mask", ph / "mask.png",
