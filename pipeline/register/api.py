@@ -137,6 +137,39 @@ def _fine_options(cfg: RegisterConfig, T_start: np.ndarray, threads: int | None)
     )
 
 
+def _fine_then_full(P: np.ndarray, target: mt.Target, T_start: np.ndarray, fine_opts: IcpOptions,
+                    cfg: RegisterConfig, rng: np.random.Generator, *, hints_all: np.ndarray | None = None):
+    """Robust ICP on a subsample of ``P`` from ``T_start``, then ``cfg.full_iterations`` on all of
+    it warm-started from the subsample's closest faces.
+
+    ``hints_all`` (N,) closest-face hints for every point (-1 = none), updated in place; ``None``
+    starts the subsample cold. Returns ``(last IcpResult, history, iterations, converged, reason,
+    subsample indices)``.
+    """
+    idx_f = _subsample(len(P), cfg.fine_points, rng)
+    fine = run_icp(P[idx_f], target, T_start, fine_opts, hints=None if hints_all is None else hints_all[idx_f])
+    history = list(fine.history)
+    iterations, converged, reason = fine.iterations, fine.converged, fine.reason
+    if hints_all is not None:
+        hints_all[idx_f] = fine.matches.faces
+    if len(idx_f) < len(P) and cfg.full_iterations > 0:
+        if hints_all is None:
+            hints_all = np.full(len(P), -1, dtype=np.int64)
+            hints_all[idx_f] = fine.matches.faces
+        full_opts = IcpOptions(**{**fine_opts.__dict__, "iterations": cfg.full_iterations, "stage": "full"})
+        full = run_icp(P, target, fine.T, full_opts, hints=hints_all)
+        history += full.history
+        iterations += full.iterations
+        if full.converged or full.iterations == cfg.full_iterations:
+            # converged on the subsample; the full-resolution polish keeps that verdict unless
+            # it diverged
+            converged = converged and full.reason in ("converged", "max_iterations")
+        else:
+            converged, reason = False, full.reason
+        fine = full
+    return fine, history, iterations, converged, reason, idx_f
+
+
 def register_points(
     points: np.ndarray,
     tree,
@@ -305,24 +338,9 @@ def register_points(
     t0 = time.perf_counter()
     c0 = time.process_time()
     fine_opts = _fine_options(cfg, T_start, threads)
-    idx_f = _subsample(len(P), cfg.fine_points, rng)
-    fine = run_icp(P[idx_f], target, T_start, fine_opts, hints=hints_all[idx_f])
-    hints_all[idx_f] = fine.matches.faces
-    history += fine.history
-    iterations = fine.iterations
-    converged, reason = fine.converged, fine.reason
-    if len(idx_f) < len(P) and cfg.full_iterations > 0:
-        full_opts = IcpOptions(**{**fine_opts.__dict__, "iterations": cfg.full_iterations, "stage": "full"})
-        full = run_icp(P, target, fine.T, full_opts, hints=hints_all)
-        history += full.history
-        iterations += full.iterations
-        if full.converged or full.iterations == cfg.full_iterations:
-            # converged on the subsample; the full-resolution polish keeps that verdict unless
-            # it diverged
-            converged = converged and full.reason in ("converged", "max_iterations")
-        else:
-            converged, reason = False, full.reason
-        fine = full
+    fine, fine_history, iterations, converged, reason, idx_f = _fine_then_full(
+        P, target, T_start, fine_opts, cfg, rng, hints_all=hints_all)
+    history += fine_history
     timings["fine"] = time.perf_counter() - t0
     timings["fine_cpu"] = time.process_time() - c0
     timings["total"] = time.perf_counter() - t_start
@@ -394,22 +412,7 @@ def refine_pose(P: np.ndarray, target: mt.Target, T_start: np.ndarray, cfg: Regi
     """
     t0, c0 = time.perf_counter(), time.process_time()
     fine_opts = _fine_options(cfg, T_start, threads)
-    idx_f = _subsample(len(P), cfg.fine_points, rng)
-    fine = run_icp(P[idx_f], target, T_start, fine_opts)
-    history = list(fine.history)
-    iterations, converged, reason = fine.iterations, fine.converged, fine.reason
-    if len(idx_f) < len(P) and cfg.full_iterations > 0:
-        hints = np.full(len(P), -1, dtype=np.int64)
-        hints[idx_f] = fine.matches.faces
-        full_opts = IcpOptions(**{**fine_opts.__dict__, "iterations": cfg.full_iterations, "stage": "full"})
-        full = run_icp(P, target, fine.T, full_opts, hints=hints)
-        history += full.history
-        iterations += full.iterations
-        if full.converged or full.iterations == cfg.full_iterations:
-            converged = converged and full.reason in ("converged", "max_iterations")
-        else:
-            converged, reason = False, full.reason
-        fine = full
+    fine, history, iterations, converged, reason, _ = _fine_then_full(P, target, T_start, fine_opts, cfg, rng)
     return fine.T, converged, reason, iterations, history, {"fine": time.perf_counter() - t0, "fine_cpu": time.process_time() - c0}
 
 
