@@ -243,11 +243,25 @@ def read_yaml(path: str | Path) -> dict:
     return data
 
 
+def _files_relative_to(data: dict, folder: Path) -> dict:
+    """``*_file`` keys of a config file name files relative to that file (as a config written
+    next to its data, e.g. the phantom's ``tracker/tracker.yaml``, expects), not to the cwd."""
+    out = {}
+    for k, v in data.items():
+        if isinstance(v, dict):
+            v = _files_relative_to(v, folder)
+        elif isinstance(v, str) and k.endswith("_file") and v and not Path(v).expanduser().is_absolute():
+            v = str(folder / v)
+        out[k] = v
+    return out
+
+
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = (), base: dict | None = None) -> Config:
-    """Defaults, then ``base`` (a preset), the YAML file at ``path`` (partial is fine), then ``key=value`` overrides."""
+    """Defaults, then ``base`` (a preset), the YAML file at ``path`` (partial is fine; its
+    relative ``*_file`` paths are taken from its folder), then ``key=value`` overrides."""
     data: dict = dict(base or {})
     if path is not None:
-        data = merge(data, read_yaml(path))
+        data = merge(data, _files_relative_to(read_yaml(path), Path(path).resolve().parent))
     for item in overrides:
         data = merge(data, parse_override(item))
     return from_dict(Config, data)

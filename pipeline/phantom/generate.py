@@ -200,6 +200,10 @@ def run(cfg: PhantomConfig, *, out_dir: Path, mesh: list[Path] | None = None, me
 class _VideoWriter:
     """H.264 MP4 through imageio-ffmpeg, written under a temporary name and renamed on success.
 
+    One encoder thread: x264's bitstream depends on its thread count (which it takes from the
+    CPUs it sees), so a threaded encode makes a different video, and different SfM poses, on a
+    machine with another core count or CPU quota.
+
     H.264 with 4:2:0 chroma needs even sizes: an odd width or height gets one black column/row
     (right/bottom) in the video only; ``frames/`` and the ground truth keep the exact size.
     """
@@ -212,7 +216,7 @@ class _VideoWriter:
         self._tmp = self._ctx.__enter__()
         self._gen = imageio_ffmpeg.write_frames(
             str(self._tmp), (width + self._pad[1], height + self._pad[0]), fps=fps, codec="libx264", pix_fmt_in="rgb24", pix_fmt_out="yuv420p",
-            quality=None, output_params=["-crf", str(int(crf)), "-preset", "veryfast"], macro_block_size=1,
+            quality=None, output_params=["-crf", str(int(crf)), "-preset", "veryfast", "-threads", "1"], macro_block_size=1,
             ffmpeg_log_level="error",
         )
         self._gen.send(None)

@@ -122,9 +122,10 @@ def write_tracker(out_dir: Path, T_ct_from_camera: np.ndarray, fps: float, seed:
                f"# T_ct_from_tracker (fiducial registration, known to {cfg.ct_error_mm:g} mm / {cfg.ct_error_deg:g} deg), mm\n"
                + fmt(T_ct_from_tracker_known))
     preset = {"tracker": {
-        "poses_file": str(csv.resolve()),
-        "hand_eye_file": str((tdir / "hand_eye.txt").resolve()),
-        "ct_from_tracker_file": str((tdir / "T_ct_from_tracker.txt").resolve()),
+        # relative to tracker.yaml: the phantom is written in a temporary folder and renamed
+        "poses_file": csv.name,
+        "hand_eye_file": "hand_eye.txt",
+        "ct_from_tracker_file": "T_ct_from_tracker.txt",
         "units": "mm",
         "match": "timestamp",
         "time_offset_s": cfg.time_offset_s,

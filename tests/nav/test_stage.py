@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -99,6 +100,11 @@ def test_phantom_writes_tracker_files(tmp_path):
     trk = read_tracker_csv(cfg.tracker.poses_file)
     assert trk.keys[0] == pytest.approx(truth["time_offset_s"]) and trk.keys[-1] == pytest.approx(1234.5 + 5 / 25.0)
     np.testing.assert_allclose(read_rigid(cfg.tracker.hand_eye_file, "hand-eye"), truth["T_sensor_from_camera"], atol=1e-9)
+    # the phantom is written in a temporary folder and renamed: tracker.yaml must survive a move
+    moved = ph.rename(tmp_path / "moved")
+    cfg = load_config(moved / "tracker" / "tracker.yaml")
+    for f in (cfg.tracker.poses_file, cfg.tracker.hand_eye_file, cfg.tracker.ct_from_tracker_file):
+        assert Path(f).is_file() and Path(f).parent == moved / "tracker"
 
 
 def test_clock_offset_is_estimated_when_asked(tmp_path):
