@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError
+from pipeline.io.ply import write_mesh_f64
+from pipeline.io.vtk_xml import decode_data_array
 
 UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 MESH_SUFFIXES = (".stl", ".ply", ".obj", ".off", ".vtk", ".vtp")
@@ -180,24 +182,6 @@ def _read_vtk_legacy(data: bytes):
     return points, _fan(cells)
 
 
-def _vtp_array(el: ET.Element, appended: bytes | None, header_dtype: str) -> np.ndarray:
-    types = {"Float32": "<f4", "Float64": "<f8", "Int32": "<i4", "Int64": "<i8", "UInt32": "<u4", "UInt64": "<u8", "Int8": "<i1", "UInt8": "<u1"}
-    dt = np.dtype(types[el.get("type")])
-    fmt = el.get("format", "ascii")
-    hdt = np.dtype(header_dtype)
-    if fmt == "ascii":
-        return np.array((el.text or "").split(), dtype=dt)
-    if fmt == "binary":
-        raw = base64.b64decode("".join((el.text or "").split()))
-        n = int(np.frombuffer(raw[: hdt.itemsize], dtype=hdt)[0])
-        return np.frombuffer(raw[hdt.itemsize: hdt.itemsize + n], dtype=dt)
-    if fmt == "appended" and appended is not None:
-        off = int(el.get("offset", "0"))
-        n = int(np.frombuffer(appended[off: off + hdt.itemsize], dtype=hdt)[0])
-        return np.frombuffer(appended[off + hdt.itemsize: off + hdt.itemsize + n], dtype=dt)
-    raise InputError(f"unsupported VTP data format {fmt!r}")
-
-
 def _read_vtp(data: bytes):
     """VTK XML PolyData (ascii, inline base64 binary or raw appended data; not compressed)."""
     appended = None
@@ -215,23 +199,20 @@ def _read_vtp(data: bytes):
     piece = root.find("./PolyData/Piece")
     if piece is None:
         raise InputError("VTP file has no PolyData/Piece")
-    pts = _vtp_array(piece.find("./Points/DataArray"), appended, header).astype(np.float64).reshape(-1, 3)
+    pts = decode_data_array(piece.find("./Points/DataArray"), appended, header).astype(np.float64).reshape(-1, 3)
     polys = piece.find("./Polys")
     if polys is None:
         raise InputError("VTP file has no Polys (triangles)")
     arrays = {a.get("Name"): a for a in polys.findall("DataArray")}
-    conn = _vtp_array(arrays["connectivity"], appended, header).astype(np.int64)
-    offs = _vtp_array(arrays["offsets"], appended, header).astype(np.int64)
+    conn = decode_data_array(arrays["connectivity"], appended, header).astype(np.int64)
+    offs = decode_data_array(arrays["offsets"], appended, header).astype(np.int64)
     starts = np.concatenate([[0], offs[:-1]])
     return pts, _fan([conn[a:b] for a, b in zip(starts, offs)])
 
 
 def save_mesh_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None) -> None:
-    """Write a binary PLY with optional vertex normals (via Open3D) to ``path`` (not atomic)."""
-    from pipeline._o3d import o3d
+    """Write a binary PLY (double precision) with optional vertex normals to ``path`` (atomically).
 
-    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)), o3d.utility.Vector3iVector(np.asarray(faces, np.int32)))
-    if normals is not None:
-        m.vertex_normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
-    if not o3d.io.write_triangle_mesh(str(path), m, write_ascii=False, write_vertex_normals=normals is not None):
-        raise OSError(f"Open3D could not write {path}")
+    The one writer is :func:`pipeline.io.ply.write_mesh_f64`; this name stays for its callers.
+    """
+    write_mesh_f64(path, vertices, faces, normals)

@@ -60,7 +60,7 @@ class SlicerExport:
 def read_vtp_polydata(path: Path) -> tuple[np.ndarray, np.ndarray | None, dict[str, np.ndarray]]:
     """Points, triangles (None for a vertex cloud) and point arrays of a VTP written by
     :func:`pipeline.report.vtk.write_vtp_polydata` (inline binary or ascii, uncompressed)."""
-    from pipeline.ct.mesh_io import _vtp_array
+    from pipeline.io.vtk_xml import decode_data_array
 
     try:
         root = ET.fromstring(Path(path).read_bytes())
@@ -70,13 +70,13 @@ def read_vtp_polydata(path: Path) -> tuple[np.ndarray, np.ndarray | None, dict[s
     piece = root.find("./PolyData/Piece")
     if piece is None:
         raise InputError(f"{path} has no PolyData/Piece; rerun the report stage")
-    pts = _vtp_array(piece.find("./Points/DataArray"), None, header).astype(np.float64).reshape(-1, 3)
+    pts = decode_data_array(piece.find("./Points/DataArray"), None, header).astype(np.float64).reshape(-1, 3)
     faces = None
     polys = piece.find("./Polys")
     if polys is not None and int(piece.get("NumberOfPolys", "0")) > 0:
         arr = {a.get("Name"): a for a in polys.findall("DataArray")}
-        conn = _vtp_array(arr["connectivity"], None, header).astype(np.int64)
-        offs = _vtp_array(arr["offsets"], None, header).astype(np.int64)
+        conn = decode_data_array(arr["connectivity"], None, header).astype(np.int64)
+        offs = decode_data_array(arr["offsets"], None, header).astype(np.int64)
         if not np.array_equal(np.diff(np.concatenate([[0], offs])), np.full(len(offs), 3)):
             raise InputError(f"{path}: only triangle meshes are exported")
         faces = conn.reshape(-1, 3)
@@ -84,7 +84,7 @@ def read_vtp_polydata(path: Path) -> tuple[np.ndarray, np.ndarray | None, dict[s
     pd = piece.find("./PointData")
     for a in (pd.findall("DataArray") if pd is not None else []):
         comps = int(a.get("NumberOfComponents", "1"))
-        v = _vtp_array(a, None, header).astype(np.float64)
+        v = decode_data_array(a, None, header).astype(np.float64)
         data[a.get("Name")] = v.reshape(-1, comps) if comps > 1 else v
     return pts, faces, data
 
@@ -245,7 +245,7 @@ def export_slicer(run_dir: str | Path, out_dir: str | Path, *, ct_space: str = "
     """
     from scipy.spatial.transform import Rotation
 
-    from pipeline.report.ply import read_ply
+    from pipeline.io.ply import read_ply
     from pipeline.report.vtk import write_vtp_polydata
 
     run_dir, out_dir = Path(run_dir), Path(out_dir)

@@ -64,16 +64,13 @@ class Airway:
     def save_ply(self, path: str | Path) -> Path:
         """Write the mesh (mm, vertex normals into the lumen) as binary PLY, atomically."""
         from pipeline._o3d import o3d
-        from pipeline.io_utils import atomic_path
+        from pipeline.io.ply import write_mesh_f64
 
         mesh = o3d.geometry.TriangleMesh(
             o3d.utility.Vector3dVector(self.vertices_mm), o3d.utility.Vector3iVector(self.faces.astype(np.int32))
         )
-        mesh.compute_vertex_normals()
-        with atomic_path(path) as tmp:
-            if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False):
-                raise OSError(f"Open3D could not write {path}")
-        return Path(path)
+        mesh.compute_vertex_normals()  # Open3D's normals, as the phantom's CT mesh always had
+        return write_mesh_f64(path, np.asarray(mesh.vertices), np.asarray(mesh.triangles), np.asarray(mesh.vertex_normals))
 
 
 # ----------------------------------------------------------------------------- geometry helpers

@@ -31,7 +31,7 @@ def make_registered_run(root: Path, seed: int = 0) -> RegisteredRun:
     from pipeline.phantom.render import camera_path
     from pipeline.report import ReportConfig
     from pipeline.report import run as report
-    from pipeline.report.ply import write_ply
+    from pipeline.io.ply import write_ply
     from tests.nav.conftest import write_run
 
     cfg = PhantomConfig(seed=seed)

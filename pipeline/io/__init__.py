@@ -1,0 +1,5 @@
+"""File formats shared by several stages (no stage logic here).
+
+* :mod:`pipeline.io.ply`: the one PLY reader/writer (every vertex property kept).
+* :mod:`pipeline.io.vtk_xml`: decoding of VTK XML ``DataArray`` elements (VTP files).
+"""
