@@ -16,17 +16,6 @@ from pipeline.log import get_logger
 log = get_logger(__name__)
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals following the face winding (right-hand rule)."""
-    tri = vertices[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    vn = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(vn, faces[:, k], fn)
-    norm = np.linalg.norm(vn, axis=1, keepdims=True)
-    return vn / np.where(norm > 0, norm, 1.0)
-
-
 def lumen_votes(vertices: np.ndarray, faces: np.ndarray, face_ids: np.ndarray) -> np.ndarray:
     """For the given faces: +1 when a ray along the face normal hits the mesh again, else -1."""
     from pipeline._o3d import o3d

@@ -8,13 +8,14 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.ct.clean import clean_mesh, vertex_normals
+from pipeline.ct.clean import clean_mesh
 from pipeline.ct.config import CtConfig
 from pipeline.ct.mesh_io import UNIT_TO_MM, load_ct_mesh, mesh_suffix, save_mesh_ply
-from pipeline.ct.volume import decimate, extract_airway, is_volume, orient_into_air, read_volume
+from pipeline.ct.volume import extract_airway, is_volume, orient_into_air, read_volume
 from pipeline.errors import InputError
 from pipeline.io_utils import atomic_path, write_json
 from pipeline.log import get_logger
+from pipeline.mesh_utils import decimate, vertex_normals
 
 log = get_logger(__name__)
 
@@ -115,7 +116,7 @@ def run(cfg: CtConfig, *, source: Path | list[Path], out_dir: Path) -> CtResult:
             raise InputError(f"{unknown[0]}: unknown CT format; use STL/PLY/OBJ/OFF/VTK/VTP meshes or NIfTI/NRRD/MHA/DICOM volumes")
         V, F = _load_meshes(cfg, sources)
         if cfg.target_triangles and len(F) > cfg.target_triangles:
-            V, F = decimate(V, F, cfg.target_triangles)
+            V, F, _ = decimate(V, F, cfg.target_triangles)
         V, F, cinfo = clean_mesh(V, F, max_nonmanifold_fraction=cfg.max_nonmanifold_fraction, orient_rays=cfg.orient_rays, name=name)
         cinfo.pop("labels")
         summary.update(source_kind="mesh", units=cfg.units, threshold=None)

@@ -18,6 +18,7 @@ import numpy as np
 
 from pipeline.errors import InputError
 from pipeline.log import get_logger
+from pipeline.mesh_utils import decimate
 
 log = get_logger(__name__)
 
@@ -256,7 +257,7 @@ def extract_airway(img, *, threshold_hu: float, hu_offset: str = "auto", seed_po
         trimesh.smoothing.filter_taubin(m, iterations=int(smoothing_iterations))
         V = np.asarray(m.vertices)
     if target_triangles and len(F) > target_triangles:
-        V, F = decimate(V, F, target_triangles)
+        V, F, _ = decimate(V, F, target_triangles)
     info = {"threshold": thr, "component": how, "air_voxels": int(mask.sum()), "cut_faces_dropped": n_cut, "spacing_mm": sp.tolist(), "size": list(img.GetSize())}
     return V, F, info, warnings
 
@@ -287,12 +288,3 @@ def orient_into_air(img, V: np.ndarray, F: np.ndarray, threshold: float, labels:
             F[ids] = F[ids][:, ::-1]
             flipped += 1
     return F, flipped
-
-
-def decimate(V: np.ndarray, F: np.ndarray, target_triangles: int) -> tuple[np.ndarray, np.ndarray]:
-    """Quadric decimation to about ``target_triangles`` (Open3D)."""
-    from pipeline._o3d import o3d
-
-    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F.astype(np.int32)))
-    m = m.simplify_quadric_decimation(int(target_triangles))
-    return np.asarray(m.vertices, dtype=np.float64), np.asarray(m.triangles, dtype=np.int64)

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from pipeline.ct.clean import clean_mesh, vertex_normals
+from pipeline.ct.clean import clean_mesh
+from pipeline.mesh_utils import vertex_normals
 from pipeline.errors import InputError
 
 from .conftest import open_cylinder
