@@ -17,6 +17,7 @@ import numpy as np
 from pipeline.errors import InputError
 from pipeline.io_utils import atomic_path, read_json, require_file, write_json, write_text
 from pipeline.log import get_logger
+from pipeline.mesh_utils import decimate
 from pipeline.report.config import ReportConfig
 from pipeline.report.errormap import (
     SIGN_CONVENTION,
@@ -123,28 +124,6 @@ def _rotate_normals(T: np.ndarray, normals: np.ndarray | None) -> np.ndarray | N
     n = normals @ T[:3, :3].T
     norm = np.linalg.norm(n, axis=1, keepdims=True)
     return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
-
-
-def decimate(vertices: np.ndarray, faces: np.ndarray, max_faces: int, values: dict[str, np.ndarray] | None = None):
-    """Quadric decimation to at most ``max_faces`` triangles; vertex arrays follow the nearest old vertex.
-
-    Returns ``(vertices, faces, values)``; the input unchanged when already small enough.
-    """
-    values = values or {}
-    if len(faces) <= max_faces:
-        return vertices, faces, values
-    from scipy.spatial import cKDTree
-
-    from pipeline._o3d import o3d
-
-    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices),
-                                  o3d.utility.Vector3iVector(faces.astype(np.int32)))
-    m = m.simplify_quadric_decimation(target_number_of_triangles=int(max_faces))
-    m.remove_unreferenced_vertices()
-    v2 = np.asarray(m.vertices)
-    f2 = np.asarray(m.triangles).astype(np.int64)
-    _, idx = cKDTree(vertices).query(v2)
-    return v2, f2, {k: np.asarray(a)[idx] for k, a in values.items()}
 
 
 def _subsample(n: int, k: int, seed: int) -> np.ndarray:
