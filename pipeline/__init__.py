@@ -6,8 +6,9 @@ patient's CT (similarity ICP over a covariance tree) -> error maps and a report.
 
 import os as _os
 
-# Spinning OpenMP workers (torch, Open3D) slow everything down on a loaded or small machine;
-# this must be set before either library loads.
+# Spinning OpenMP workers (torch, Open3D) slow everything down on a loaded or small machine
+# (torch 4-10x slower on a shared 2-core machine); this must be set before either library loads,
+# and every module of the package runs this file first, so it is set here only.
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from importlib.metadata import PackageNotFoundError, version as _version
