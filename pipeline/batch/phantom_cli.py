@@ -5,17 +5,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from pipeline.phantom.cli import size_arg
+
 HELP = "make a cohort of phantom cases (varied seeds, anatomies, appearance) and its cohort.yaml"
 
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--size {text!r}: use WxH, e.g. 160x128") from None
-    if w < 32 or h < 32:
-        raise argparse.ArgumentTypeError(f"--size {text!r}: width and height must be at least 32")
-    return w, h
+_size = size_arg(32, "160x128")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
