@@ -2,4 +2,5 @@
 
 * :mod:`pipeline.io.ply`: the one PLY reader/writer (every vertex property kept).
 * :mod:`pipeline.io.vtk_xml`: decoding of VTK XML ``DataArray`` elements (VTP files).
+* :mod:`pipeline.io.video`: the video / image-folder frame reader of the frames and nav stages.
 """

@@ -90,13 +90,13 @@ def video_frame_count(source: Path | None) -> int:
     """Number of frames of a video file (0 when unknown), or of images in a folder."""
     if source is None or not Path(source).exists():
         return 0
-    from pipeline.frames.stage import FrameSource
+    from pipeline.io.video import FrameSource
 
     try:
         src = FrameSource(Path(source))
     except InputError:
         return 0
-    return int(getattr(src, "_count_hint", 0)) if src.is_video else len(src.paths)
+    return src.frame_count
 
 
 def check_files(cfg: TrackerConfig, poses: Path, hand_eye: Path | None = None, ct_from_tracker: Path | None = None,
