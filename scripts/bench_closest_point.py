@@ -32,7 +32,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from pipeline.spatial import STRATEGIES, CovarianceTree  # noqa: E402
-from pipeline.spatial.meshes import bent_tube, load_bunny, load_upper_airway_mm  # noqa: E402
+from pipeline.spatial.meshes import bent_tube, load_upper_airway_mm  # noqa: E402
+from tests.fixtures.meshes import load_bunny  # noqa: E402  (test data, not in the package)
 
 DATA = REPO / ".." / "shared" / "data"
 SLOW = {"LinearSearch", "BoundingSphereSearch"}  # O(F) per query: run on a subsample

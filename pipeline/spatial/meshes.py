@@ -2,8 +2,8 @@
 
 ``bent_tube``: a synthetic airway-like tube (millimetres); ``read_stl``: (gzipped) ASCII or
 binary STL with duplicate vertices merged; ``load_upper_airway_mm``: the real CT airway of
-``shared/data/upper-airway-pd01`` (centimetres upstream, converted to mm here);
-``load_bunny``: the Stanford bunny (metres).
+``shared/data/upper-airway-pd01`` (centimetres upstream, converted to mm here). The bunny
+loader lives in ``tests/fixtures/meshes.py``.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["bent_tube", "read_stl", "load_upper_airway_mm", "load_bunny", "AIRWAY_TUBE_PARTS"]
+__all__ = ["bent_tube", "read_stl", "load_upper_airway_mm", "AIRWAY_TUBE_PARTS"]
 
 #: The patches of the upper-airway data set that form one continuous tube.
 AIRWAY_TUBE_PARTS = ("pharynx", "larynx", "trachea")
@@ -96,11 +96,3 @@ def load_upper_airway_mm(data_dir: Path, parts=AIRWAY_TUBE_PARTS) -> tuple[np.nd
         fs.append(f + off)
         off += v.shape[0]
     return np.concatenate(vs), np.concatenate(fs)
-
-
-def load_bunny(data_dir: Path) -> tuple[np.ndarray, np.ndarray]:
-    """The Stanford bunny of ``<data_dir>/bunny/bunny.ply`` (metres)."""
-    import trimesh
-
-    mesh = trimesh.load(Path(data_dir) / "bunny" / "bunny.ply", process=False, force="mesh")
-    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from pipeline.spatial import CovarianceTree, closest_points_bruteforce
-from pipeline.spatial.meshes import load_bunny, load_upper_airway_mm
+from pipeline.spatial.meshes import load_upper_airway_mm
+from tests.fixtures.meshes import load_bunny
 
 from .conftest import data_dir_or_skip, queries_around
 from .helpers import assert_valid_closest
