@@ -123,6 +123,21 @@ def _spread_subset(dirs: np.ndarray, k: int) -> np.ndarray:
     return ini.farthest_point_sample(dirs, min(k, len(dirs)))
 
 
+def supported(points: np.ndarray, k: int = 10, factor: float = 2.0) -> np.ndarray:
+    """(N,) True for points on a densely sampled surface: the distance to the ``k``-th neighbour
+    at most ``factor`` x its median. Isolated points (MVS floaters, outliers) fail. The ray
+    subsets are drawn from these: farthest-point sampling of directions otherwise prefers
+    outliers, whose directions are the unusual ones."""
+    from scipy.spatial import cKDTree
+
+    P = np.asarray(points, np.float64)
+    if len(P) <= 4 * k:
+        return np.ones(len(P), bool)
+    dk = cKDTree(P).query(P, k=k + 1)[0][:, -1]
+    keep = dk <= factor * np.median(dk)
+    return keep if keep.sum() >= 4 * k else np.ones(len(P), bool)
+
+
 def _robust_scale(log_ratio: np.ndarray, weight: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Median of the log scales along the last axis, the count of rays within ``tol`` of it
     and the mean clipped deviation (tie-break). A ray's deviation is weighted by its length
@@ -188,7 +203,8 @@ def camera_search(points: np.ndarray, cameras: np.ndarray, target, space: FreeSp
         pos = np.flatnonzero(np.linalg.norm(X - x_prior, axis=1) <= prior.tolerance_mm + 0.5 * table.spacing_mm)
         log_s_lo = np.log(prior.scale / prior.tolerance_scale)
         log_s_hi = np.log(prior.scale * prior.tolerance_scale)
-    sub1 = _spread_subset(d, cfg.search_rays)
+    sup = np.flatnonzero(supported(P))
+    sub1 = sup[_spread_subset(d[sup], cfg.search_rays)]
     e1 = np.einsum("rij,mj->rmi", R, d[sub1])
     idx1 = cube_index(e1, table.n)
     logL1 = np.log(L[sub1])
@@ -221,7 +237,7 @@ def camera_search(points: np.ndarray, cameras: np.ndarray, target, space: FreeSp
 
     # exact rays, more of them, from the same positions
     t0 = time.perf_counter()
-    sub2 = _spread_subset(d, cfg.search_rays_fine)
+    sub2 = sup[_spread_subset(d[sup], cfg.search_rays_fine)]
     Xh, Rh = X[best_key[:, 0]], R[best_key[:, 1]]
     w2 = L[sub2] / np.median(L[sub2])
 
