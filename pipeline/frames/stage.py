@@ -339,34 +339,34 @@ def load_mask_image(path: Path, width: int, height: int) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 
 
-def run(cfg: FramesConfig, *, source: Path, intrinsics: Path, out_dir: Path, mask: Path | None = None) -> FramesResult:
-    """Choose keyframes of ``source`` and write undistorted images, masks and the camera.
+@dataclass
+class _FrameScores:
+    """Per-source-frame measures of pass 1 (index = source frame index) and the frame size."""
 
-    Args:
-        cfg: stage configuration.
-        source: video file or folder of images.
-        intrinsics: calibration YAML (see :mod:`pipeline.camera`), in pixels of its width/height.
-        out_dir: stage folder; receives ``images/``, ``masks/``, ``camera.yaml``, ``frames.json``.
-        mask: optional fixed mask image (non-zero = valid) in source pixels.
+    sharpness: np.ndarray
+    motion: np.ndarray
+    view_change: np.ndarray
+    flow_consistent: list[float]
+    mean_small: np.ndarray
+    """Sum of the 480 px grey frames (float64); divide by ``n_frames`` for the mean."""
+    width: int
+    height: int
+    fixed_mask: np.ndarray | None
+    """The ``mask`` image as bool (H, W) in source pixels, or None."""
 
-    Returns:
-        :class:`FramesResult`.
+    @property
+    def n_frames(self) -> int:
+        return len(self.sharpness)
 
-    Raises:
-        InputError: unreadable source, bad calibration or mask.
-    """
-    out_dir = Path(out_dir)
-    intr = load_intrinsics(intrinsics)
-    src = FrameSource(Path(source), cfg.name_format)
 
-    # pass 1: sharpness, motion, mean frame
+def _score_frames(cfg: FramesConfig, src: FrameSource, mask: Path | None) -> _FrameScores:
+    """Pass 1 over every frame: sharpness, grey motion, view change (optical flow) and the mean frame."""
     sharp, motion, change, consistent = [], [], [], []
     prev = None
     prev_flow = None
     flow_mask = None
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
     mean_acc = None
-    n_mean = 0
     width = height = None
     fixed_mask_src = None
     total = None if src.is_video else len(src.paths)
@@ -404,66 +404,50 @@ def run(cfg: FramesConfig, *, source: Path, intrinsics: Path, out_dir: Path, mas
             mean_acc = small.astype(np.float64)
         else:
             mean_acc += small
-        n_mean += 1
     if not sharp:
         raise InputError(f"no frame could be read from {src.source}; is the video empty or corrupt?")
-    sharp_a, motion_a = np.array(sharp), np.array(motion)
-    n_src = len(sharp)
-    if np.all(sharp_a < 1e-3):
+    scores = _FrameScores(np.array(sharp), np.array(motion), np.array(change), consistent, mean_acc, width, height,
+                          fixed_mask_src)
+    if np.all(scores.sharpness < 1e-3):
         raise InputError(f"{src.source}: every frame is flat (no texture at all); is the video black?")
+    return scores
 
-    # calibration vs frame size
-    if (intr.width, intr.height) != (width, height):
-        if abs(intr.width / intr.height - width / height) > 0.01:
-            raise InputError(
-                f"intrinsics {intrinsics} are for {intr.width}x{intr.height} but the frames are "
-                f"{width}x{height} (another aspect ratio); calibrate at the video's resolution"
-            )
-        log.info("scaling intrinsics from %dx%d to the frame size %dx%d", intr.width, intr.height, width, height)
-        intr = intr.scaled(width, height)
-    out_w, out_h = output_size(width, height, cfg.max_size_px)
 
-    # field of view
-    if fixed_mask_src is not None:
-        fov_src = fixed_mask_src
-        fov_how = f"mask image {mask}"
-    elif cfg.detect_fov:
-        mean_small = (mean_acc / n_mean).astype(np.float32)
+def _field_of_view(cfg: FramesConfig, scores: _FrameScores, src: FrameSource, mask: Path | None) -> tuple[np.ndarray, str]:
+    """The field of view in source pixels (bool (H, W)) and how it was found."""
+    width, height = scores.width, scores.height
+    if scores.fixed_mask is not None:
+        return scores.fixed_mask, f"mask image {mask}"
+    if cfg.detect_fov:
+        mean_small = (scores.mean_small / scores.n_frames).astype(np.float32)
         fov_small = detect_fov_mask(mean_small, cfg.fov_threshold)
         fov_src = cv2.resize(fov_small.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST) > 0
-        fov_how = "detected (dark border)"
         if fov_src.mean() < 0.05:
             raise InputError(f"{src.source}: field-of-view detection found no bright region; pass --mask FILE")
-    else:
-        fov_src = np.ones((height, width), bool)
-        fov_how = "whole image"
-    und = Undistorter(intr, out_w, out_h, valid=fov_src, keep_fov=cfg.undistort_keep_fov)
-    fov = und.mask(fov_src)
-    if cfg.fov_erode_px > 0:
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.fov_erode_px + 1,) * 2)
-        fov = cv2.erode(fov.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
+        return fov_src, "detected (dark border)"
+    return np.ones((height, width), bool), "whole image"
 
-    change_a = np.array(change)
-    keep, dropped = select_keyframes(sharp_a, motion_a, cfg, change_a)
-    if not keep:
-        raise InputError(f"{src.source}: no keyframe survived selection; lower frames.min_sharpness_ratio")
-    cum_change = np.concatenate([[0.0], np.cumsum(change_a[1:])])
+
+def _overlap_warning(cfg: FramesConfig, src: FrameSource, keep: list[int], dropped: dict, change: np.ndarray):
+    """View changes between consecutive keyframes, and a warning when thinning to ``max_frames``
+    left one above ``max_view_change`` (or None)."""
+    cum_change = np.concatenate([[0.0], np.cumsum(change[1:])])
     gaps = np.diff(cum_change[keep]) if len(keep) > 1 else np.zeros(0)
-    overlap_warning = None
     if len(gaps) and cfg.max_frames > 0 and len(dropped) and gaps.max() > cfg.max_view_change:
         g = int(np.argmax(gaps))
-        thinned = any(r.startswith("thinned") for r in dropped.values())
-        if thinned:
-            overlap_warning = (
+        if any(r.startswith("thinned") for r in dropped.values()):
+            return gaps, (
                 f"frames.max_frames {cfg.max_frames} leaves a view change of {gaps[g]:.2f} of the width between "
                 f"keyframes {src.name(keep[g])} and {src.name(keep[g + 1])} (> frames.max_view_change "
                 f"{cfg.max_view_change}): neighbouring keyframes may not overlap and SfM may split; raise frames.max_frames"
             )
-            log.warning("%s", overlap_warning)
-    log.info("frames: %d keyframes of %d source frames (%s field of view)", len(keep), n_src, fov_how)
+    return gaps, None
 
-    # pass 2: write keyframes
-    out_dir.mkdir(parents=True, exist_ok=True)
+
+def _write_keyframes(cfg: FramesConfig, src: FrameSource, keep: list[int], und: Undistorter, fov: np.ndarray,
+                     scores: _FrameScores, out_dir: Path) -> tuple[list[str], list[dict]]:
+    """Pass 2: undistorted keyframes into ``images/`` and their masks into ``masks/`` (atomically);
+    returns the names and the per-keyframe records of ``frames.json``."""
     records = []
     names = []
     with atomic_dir(out_dir / "images") as img_tmp, atomic_dir(out_dir / "masks") as mask_tmp:
@@ -486,16 +470,69 @@ def run(cfg: FramesConfig, *, source: Path, intrinsics: Path, out_dir: Path, mas
                 {
                     "name": name,
                     "source_index": i,
-                    "sharpness": sharp_a[i],
-                    "motion": motion_a[i],
-                    "view_change": float(change_a[i]),
-                    "flow_consistent": float(consistent[i]),
+                    "sharpness": scores.sharpness[i],
+                    "motion": scores.motion[i],
+                    "view_change": float(scores.view_change[i]),
+                    "flow_consistent": float(scores.flow_consistent[i]),
                     "valid_fraction": float(valid.mean()),
                     "specular_fraction": spec_frac,
                 }
             )
         if len(names) != len(keep):
             raise InputError(f"{src.source}: only {len(names)} of {len(keep)} selected frames could be read back")
+    return names, records
+
+
+def run(cfg: FramesConfig, *, source: Path, intrinsics: Path, out_dir: Path, mask: Path | None = None) -> FramesResult:
+    """Choose keyframes of ``source`` and write undistorted images, masks and the camera.
+
+    Args:
+        cfg: stage configuration.
+        source: video file or folder of images.
+        intrinsics: calibration YAML (see :mod:`pipeline.camera`), in pixels of its width/height.
+        out_dir: stage folder; receives ``images/``, ``masks/``, ``camera.yaml``, ``frames.json``.
+        mask: optional fixed mask image (non-zero = valid) in source pixels.
+
+    Returns:
+        :class:`FramesResult`.
+
+    Raises:
+        InputError: unreadable source, bad calibration or mask.
+    """
+    out_dir = Path(out_dir)
+    intr = load_intrinsics(intrinsics)
+    src = FrameSource(Path(source), cfg.name_format)
+    scores = _score_frames(cfg, src, mask)
+    width, height, n_src = scores.width, scores.height, scores.n_frames
+
+    # calibration vs frame size
+    if (intr.width, intr.height) != (width, height):
+        if abs(intr.width / intr.height - width / height) > 0.01:
+            raise InputError(
+                f"intrinsics {intrinsics} are for {intr.width}x{intr.height} but the frames are "
+                f"{width}x{height} (another aspect ratio); calibrate at the video's resolution"
+            )
+        log.info("scaling intrinsics from %dx%d to the frame size %dx%d", intr.width, intr.height, width, height)
+        intr = intr.scaled(width, height)
+    out_w, out_h = output_size(width, height, cfg.max_size_px)
+
+    fov_src, fov_how = _field_of_view(cfg, scores, src, mask)
+    und = Undistorter(intr, out_w, out_h, valid=fov_src, keep_fov=cfg.undistort_keep_fov)
+    fov = und.mask(fov_src)
+    if cfg.fov_erode_px > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.fov_erode_px + 1,) * 2)
+        fov = cv2.erode(fov.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
+
+    keep, dropped = select_keyframes(scores.sharpness, scores.motion, cfg, scores.view_change)
+    if not keep:
+        raise InputError(f"{src.source}: no keyframe survived selection; lower frames.min_sharpness_ratio")
+    gaps, overlap_warning = _overlap_warning(cfg, src, keep, dropped, scores.view_change)
+    if overlap_warning:
+        log.warning("%s", overlap_warning)
+    log.info("frames: %d keyframes of %d source frames (%s field of view)", len(keep), n_src, fov_how)
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    names, records = _write_keyframes(cfg, src, keep, und, fov, scores, out_dir)
     camera_path = save_intrinsics(out_dir / "camera.yaml", und.out)
     summary = {
         "source": str(src.source),
