@@ -179,6 +179,49 @@ def prior_tolerance(cfg: TrackerConfig, fit_rms_mm: float, fit_rotation_deg: flo
     }
 
 
+def _check_overlap(cfg: TrackerConfig, trk, m, names: list[str], src: np.ndarray, fps: float) -> None:
+    """Refuse (:class:`InputError`) when too few keyframes found a tracker pose: the clocks do not overlap."""
+    if len(m.indices) / len(names) >= cfg.min_matched_fraction and len(m.indices) >= 3:
+        return
+    if trk.key_kind == "time":
+        t_frames = cfg.time_offset_s + src / fps
+        span = (f"covers t=[{trk.keys[0]:.3f}, {trk.keys[-1]:.3f}] s but the keyframes are at "
+                f"[{t_frames.min():.3f}, {t_frames.max():.3f}] s on the tracker clock "
+                f"(tracker.time_offset_s={cfg.time_offset_s:g}, {fps:g} frames/s); set tracker.time_offset_s "
+                "to the tracker time of video frame 0")
+    else:
+        span = (f"covers frames {int(trk.keys[0])}..{int(trk.keys[-1])} but the keyframes are source frames "
+                f"{int(src.min())}..{int(src.max())}")
+    raise InputError(f"tracker file {trk.path}: the clocks do not overlap: it {span} "
+                     f"({len(m.indices)} of {len(names)} keyframes matched)")
+
+
+def _fit_problems(cfg: TrackerConfig, fit, inlier_frac: float) -> list[str]:
+    """Why the fitted similarity is not trusted (empty: trusted)."""
+    problems = []
+    if fit.rms_mm > cfg.max_residual_mm:
+        problems.append(f"camera centres disagree with the images by {fit.rms_mm:.2f} mm RMS (> tracker.max_residual_mm "
+                        f"{cfg.max_residual_mm:g})")
+    if fit.median_rotation_deg > cfg.max_rotation_residual_deg:
+        problems.append(f"orientations disagree by {fit.median_rotation_deg:.2f} deg median (> "
+                        f"tracker.max_rotation_residual_deg {cfg.max_rotation_residual_deg:g}); check the hand-eye file")
+    if inlier_frac < cfg.min_inlier_fraction:
+        problems.append(f"only {100 * inlier_frac:.0f} % of the keyframes are inliers (< {100 * cfg.min_inlier_fraction:.0f} %)")
+    return problems
+
+
+def _write_cameras_tracked(path: Path, names: list[str], src: np.ndarray, indices, T_tracker_from_camera: np.ndarray,
+                           fit) -> Path:
+    """``cameras_tracked.json``: per matched keyframe its tracked camera pose (mm) and fit residuals."""
+    return write_json(path, {
+        "convention": "T_tracker_from_camera = T_tracker_from_sensor @ T_sensor_from_camera; OpenCV camera axes; mm",
+        "frames": [{"name": names[k], "source_index": int(src[k]), "T_tracker_from_camera": T_tracker_from_camera[j],
+                    "position_residual_mm": float(fit.position_residual_mm[j]),
+                    "rotation_residual_deg": float(fit.rotation_residual_deg[j]), "inlier": bool(fit.inliers[j])}
+                   for j, k in enumerate(indices)],
+    })
+
+
 def run(
     cfg: TrackerConfig,
     *,
@@ -208,19 +251,7 @@ def run(
     if cfg.time_offset_search_s > 0 and trk.key_kind == "time" and cfg.match != "index":
         offset, offset_search = estimate_time_offset(cfg, trk, src, fps, T_sensor_from_camera, T_world_from_cam)
     m = match_frames(trk, src, mode=cfg.match, frame_rate_hz=fps, time_offset_s=offset, max_gap_s=cfg.max_gap_s)
-    frac = len(m.indices) / len(names)
-    if frac < cfg.min_matched_fraction or len(m.indices) < 3:
-        if trk.key_kind == "time":
-            t_frames = cfg.time_offset_s + src / fps
-            span = (f"covers t=[{trk.keys[0]:.3f}, {trk.keys[-1]:.3f}] s but the keyframes are at "
-                    f"[{t_frames.min():.3f}, {t_frames.max():.3f}] s on the tracker clock "
-                    f"(tracker.time_offset_s={cfg.time_offset_s:g}, {fps:g} frames/s); set tracker.time_offset_s "
-                    "to the tracker time of video frame 0")
-        else:
-            span = (f"covers frames {int(trk.keys[0])}..{int(trk.keys[-1])} but the keyframes are source frames "
-                    f"{int(src.min())}..{int(src.max())}")
-        raise InputError(f"tracker file {trk.path}: the clocks do not overlap: it {span} "
-                         f"({len(m.indices)} of {len(names)} keyframes matched)")
+    _check_overlap(cfg, trk, m, names, src, fps)
     T_trk_cam = m.T_tracker_from_sensor @ T_sensor_from_camera
     wfc = T_world_from_cam[m.indices]
     try:
@@ -229,15 +260,7 @@ def run(
     except ValueError as exc:
         raise InputError(f"tracker file {trk.path}: {exc}") from exc
     inlier_frac = float(fit.inliers.mean())
-    problems = []
-    if fit.rms_mm > cfg.max_residual_mm:
-        problems.append(f"camera centres disagree with the images by {fit.rms_mm:.2f} mm RMS (> tracker.max_residual_mm "
-                        f"{cfg.max_residual_mm:g})")
-    if fit.median_rotation_deg > cfg.max_rotation_residual_deg:
-        problems.append(f"orientations disagree by {fit.median_rotation_deg:.2f} deg median (> "
-                        f"tracker.max_rotation_residual_deg {cfg.max_rotation_residual_deg:g}); check the hand-eye file")
-    if inlier_frac < cfg.min_inlier_fraction:
-        problems.append(f"only {100 * inlier_frac:.0f} % of the keyframes are inliers (< {100 * cfg.min_inlier_fraction:.0f} %)")
+    problems = _fit_problems(cfg, fit, inlier_frac)
     trusted = not problems
     s, R, t = decompose_similarity(fit.T_tracker_from_sfm)
     summary = {
@@ -268,13 +291,7 @@ def run(
     }
     write_json(out_dir / "T_tracker_from_cloud.json", {"T_tracker_from_cloud": fit.T_tracker_from_sfm, "scale_mm_per_unit": s,
                                                        "trusted": trusted})
-    write_json(out_dir / "cameras_tracked.json", {
-        "convention": "T_tracker_from_camera = T_tracker_from_sensor @ T_sensor_from_camera; OpenCV camera axes; mm",
-        "frames": [{"name": names[k], "source_index": int(src[k]), "T_tracker_from_camera": T_trk_cam[j],
-                    "position_residual_mm": float(fit.position_residual_mm[j]),
-                    "rotation_residual_deg": float(fit.rotation_residual_deg[j]), "inlier": bool(fit.inliers[j])}
-                   for j, k in enumerate(m.indices)],
-    })
+    _write_cameras_tracked(out_dir / "cameras_tracked.json", names, src, m.indices, T_trk_cam, fit)
     prior_path = None
     if T_ct_from_tracker is not None:
         T_prior = T_ct_from_tracker @ fit.T_tracker_from_sfm
