@@ -478,6 +478,10 @@ dense:
   num_threads: 2
   # torch device for the plane sweep: 'auto' (CUDA when available), 'cpu' or 'cuda'.
   device: auto
+  # Also reconstruct every further SfM fragment (``sfm/fragments/<k>``, k >= 1, see
+  # ``sfm.min_fragment_frames``) into ``dense/fragments/<k>/``, one after the other (the memory
+  # held does not grow with their number); False: the largest model only.
+  fragments: true
 # Stage 4: the CT target.
 ct:
   # Units of a mesh input: 'mm', 'cm' or 'm' (volumes carry their own spacing in mm).

@@ -110,11 +110,31 @@ def _register(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
         tol = read_json(prior)["tolerance"]
         rcfg = dataclasses.replace(rcfg, init_tolerance_mm=tol["translation_mm"], init_tolerance_deg=tol["rotation_deg"],
                                    init_tolerance_scale=tol["scale_ratio"])
+    frags, main_frames = _fragment_inputs(rf)
     return register.run(
         rcfg, cloud=rf.stage_dir("dense") / "cloud.ply", ct_mesh=rf.stage_dir("ct") / "ct_mesh.ply", out_dir=out,
         init=prior if use_prior else None,
         cameras=cams if cams.is_file() else None,
+        fragments=frags or None, main_frames=main_frames,
     )
+
+
+def _fragment_inputs(rf: RunFolder):
+    """The further SfM fragments (k >= 1) the dense stage listed, with their clouds and cameras."""
+    from pipeline.register.stage import FragmentInput
+
+    dense = rf.stage_dir("dense")
+    listed = read_json(dense / "dense.json").get("fragments") or [] if (dense / "dense.json").is_file() else []
+    out, main_frames = [], 0
+    for f in listed:
+        if f["path"] == ".":
+            main_frames = int(f.get("frames", 0))
+            continue
+        ok = f.get("status") == "ok"
+        out.append(FragmentInput(int(f["id"]), dense / f["path"] / "cloud.ply" if ok else None,
+                                 rf.stage_dir("sfm") / "fragments" / str(f["id"]) / "cameras.json",
+                                 int(f.get("frames", 0)), "" if ok else f"dense: {f.get('reason', 'failed')}"))
+    return out, main_frames
 
 
 def _evaluate(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:

@@ -101,3 +101,8 @@ class DenseConfig:
 
     device: str = "auto"
     """torch device for the plane sweep: 'auto' (CUDA when available), 'cpu' or 'cuda'."""
+
+    fragments: bool = True
+    """Also reconstruct every further SfM fragment (``sfm/fragments/<k>``, k >= 1, see
+    ``sfm.min_fragment_frames``) into ``dense/fragments/<k>/``, one after the other (the memory
+    held does not grow with their number); False: the largest model only."""

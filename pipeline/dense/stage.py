@@ -355,23 +355,24 @@ def poisson_surface(pcd, depth: int, trim_quantile: float):
 
 def run(cfg: DenseConfig, *, frames_dir: Path | None, sfm_dir: Path, out_dir: Path,
         colmap: Path | None = None) -> DenseResult:
-    """Dense cloud and surface of the SfM model in ``sfm_dir``.
+    """Dense cloud and surface of the SfM model in ``sfm_dir``, and of each further SfM fragment.
 
     Args:
         cfg: stage configuration (``preset`` applied first).
         frames_dir: frames stage folder (``images/``, ``masks/``); unused with ``colmap``.
-        sfm_dir: sfm stage folder (``model/``).
-        out_dir: receives ``cloud.ply`` (SfM units, colours, normals), ``surface.ply``, ``dense.json``.
+        sfm_dir: sfm stage folder (``model/``; ``fragments/<k>/model`` listed in ``sfm.json``).
+        out_dir: receives ``cloud.ply`` (SfM units, colours, normals), ``surface.ply``, ``dense.json``
+            of the largest model, and ``fragments/<k>/`` (the same files) of each further fragment
+            when ``cfg.fragments``; ``dense.json["fragments"]`` lists them all, fragment 0 first.
         colmap: an existing COLMAP workspace (see :mod:`pipeline.dense.workspace`): its
-            ``fused.ply``, else its depth maps, else its images are used.
+            ``fused.ply``, else its depth maps, else its images are used (one model, no fragments).
 
     Raises:
-        StageFailed: empty depth maps or an empty fused cloud.
+        StageFailed: empty depth maps or an empty fused cloud of the largest model (a further
+            fragment that fails is listed with its reason in ``dense.json``, the stage goes on).
         InputError: a missing model, or a COLMAP workspace the stage cannot use (named).
     """
     import pycolmap
-
-    from pipeline._o3d import o3d
 
     cfg = resolve(cfg)
     sfm_dir, out_dir = Path(sfm_dir), Path(out_dir)
@@ -380,6 +381,66 @@ def run(cfg: DenseConfig, *, frames_dir: Path | None, sfm_dir: Path, out_dir: Pa
     backend = cfg.backend
     if backend == "auto":
         backend = "colmap" if pycolmap.has_cuda else "torch"
+    t_all = time.perf_counter()
+    listed = sfm_fragments(sfm_dir) if colmap is None else []
+    summary, result = _reconstruct(cfg, backend, frames_dir, sfm_dir, out_dir, colmap)
+    frags = [_fragment_entry(listed[0] if listed else {"id": 0}, ".", summary)]
+    if cfg.fragments:
+        for f in listed[1:]:
+            fid = int(f["id"])
+            fdir = out_dir / "fragments" / str(fid)
+            log.info("dense: fragment %d (%d frames)", fid, len(f.get("frames", [])))
+            try:
+                fsum, _ = _reconstruct(cfg, backend, frames_dir, sfm_dir / f["path"], fdir, None)
+                frags.append(_fragment_entry(f, f"fragments/{fid}", fsum))
+            except StageFailed as exc:
+                # a fragment that yields no dense cloud is a result to report, not the stage's failure
+                log.warning("dense: fragment %d failed: %s", fid, exc)
+                frags.append({"id": fid, "path": f"fragments/{fid}", "frames": len(f.get("frames", [])),
+                              "status": "failed", "reason": str(exc)})
+    summary["fragments"] = frags
+    summary["timings_s"]["all_fragments_s"] = time.perf_counter() - t_all
+    write_json(out_dir / "dense.json", summary)
+    if len(frags) > 1:
+        log.info("dense: %d fragments: %s", len(frags), ", ".join(
+            f"{f['id']}: {f['num_points']} points" if f["status"] == "ok" else f"{f['id']}: failed" for f in frags))
+    return result
+
+
+def sfm_fragments(sfm_dir: Path) -> list[dict]:
+    """The fragments ``sfm.json`` lists whose ``model/`` exists (fragment 0 = the top-level model)."""
+    from pipeline.io_utils import read_json
+
+    path = Path(sfm_dir) / "sfm.json"
+    info = read_json(path) if path.is_file() else {}
+    out = []
+    for k, f in enumerate(info.get("fragments") or []):
+        f = {"id": k, **f}
+        if (Path(sfm_dir) / f.get("path", f"fragments/{f['id']}") / "model").is_dir():
+            out.append({"path": f"fragments/{f['id']}", **f})
+    return out
+
+
+def _fragment_entry(frag: dict, path: str, summary: dict) -> dict:
+    return {
+        "id": int(frag.get("id", 0)),
+        "path": path,
+        "frames": len(frag["frames"]) if "frames" in frag else summary["num_views"],
+        "status": "ok",
+        "num_views": summary["num_views"],
+        "num_points": summary["num_points"],
+        "num_surface_vertices": summary["num_surface_vertices"],
+        **{k: summary[k] for k in ("accepted_fraction_median", "accepted_fraction_min") if k in summary},
+        "voxel_size": summary.get("voxel_size"),
+        "seconds": summary["timings_s"].get("total_s"),
+    }
+
+
+def _reconstruct(cfg: DenseConfig, backend: str, frames_dir: Path | None, sfm_dir: Path, out_dir: Path,
+                 colmap: Path | None) -> tuple[dict, DenseResult]:
+    """Depth maps, fusion, clean-up and surface of the model ``sfm_dir/model`` into ``out_dir``."""
+    from pipeline._o3d import o3d
+
     timings: dict[str, float] = {}
     t_all = time.perf_counter()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -449,7 +510,7 @@ def run(cfg: DenseConfig, *, frames_dir: Path | None, sfm_dir: Path, out_dir: Pa
     }
     summary_path = write_json(out_dir / "dense.json", summary)
     log.info("dense: %d points (%d fused), %.1f s", n, n_raw, timings["total_s"])
-    return DenseResult(
+    return summary, DenseResult(
         cloud_path=out_dir / "cloud.ply",
         surface_path=surface_path,
         summary_path=summary_path,

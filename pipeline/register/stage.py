@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +35,25 @@ class RegisterResult:
     success: bool
     confidence: float
     failure_reason: str
+    fragments: list[dict] = field(default_factory=list)
+    """One entry per SfM fragment (empty without fragments): see :func:`register_fragments`."""
+    merged_cloud: Path | None = None
+    """``merged_cloud.ply``: the fragments that registered, together in CT mm (None without fragments)."""
+
+
+@dataclass
+class FragmentInput:
+    """One further SfM fragment to register on its own (its own frame and scale)."""
+
+    id: int
+    cloud: Path | None
+    """Its dense ``cloud.ply`` (SfM units of the fragment); None when the dense stage made none."""
+    cameras: Path | None = None
+    """Its ``cameras.json`` (camera centres in the fragment's frame)."""
+    frames: int = 0
+    """Keyframes registered in the fragment."""
+    reason: str = ""
+    """Why there is no cloud (the dense stage's message), when ``cloud`` is None."""
 
 
 def load_cloud(path: Path) -> np.ndarray:
@@ -160,6 +179,8 @@ def run(
     landmarks: Path | None = None,
     cameras: Path | None = None,
     units: str = "mm",
+    fragments: list[FragmentInput] | None = None,
+    main_frames: int = 0,
 ) -> RegisterResult:
     """Register ``cloud`` to ``ct_mesh`` (from the ``ct`` stage, mm); write the results.
 
@@ -168,6 +189,10 @@ def run(
     history, timings), ``out_dir/aligned_cloud.ply`` and the summary ``out_dir/register.json``
     (the same without the history). A failed registration is written
     too (``success: false`` with the reason); it does not raise.
+
+    ``fragments``: further SfM fragments, each registered on its own (see
+    :func:`register_fragments`); ``cloud`` is then fragment 0 (``main_frames`` keyframes) and
+    ``registration.json`` also lists every fragment (``fragments``) and names ``merged_cloud.ply``.
     """
     from pipeline.ct.mesh_io import load_ct_mesh
     from pipeline.register.tree import build_tree
@@ -197,24 +222,129 @@ def run(
         init_kind = f"landmarks {landmarks}"
     tree = build_tree(V, F)
     t_load = time.perf_counter() - t0
-    reg: Registration = register_points(P, tree, V, F, cfg, T_init=T_init, cameras=C)
-    reg.timings["load"] = t_load
+    target = None
+    if fragments:
+        from pipeline.register import matching as mt
+
+        target = mt.Target.from_mesh(V, F, tree, seed=cfg.seed)  # prepared once for every fragment
     out_dir = Path(out_dir)
-    data = reg.to_json()
+    reg, data, aligned_path, reg_path = _register_one(cfg, P, C, V, F, tree, target, T_init, out_dir)
+    reg.timings["load"] = t_load
+    data["timings"] = reg.timings
     data.update(cloud=str(cloud), ct_mesh=str(ct_mesh), init=init_kind, n_points=int(len(P)), n_faces=int(len(F)),
                 cameras=str(cameras) if C is not None else None, n_cameras=0 if C is None else int(len(C)))
-    aligned = sv.apply(reg.T_ct_from_cloud, P)
-    from pipeline._o3d import o3d
-
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(aligned))
-    aligned_path = out_dir / "aligned_cloud.ply"
-    with atomic_path(aligned_path) as tmp:
-        if not o3d.io.write_point_cloud(str(tmp), pcd):
-            raise OSError(f"could not write {aligned_path}")
+    frag_list: list[dict] = []
+    merged = None
+    if fragments:
+        main = _fragment_summary(0, "." , reg, len(P), 0 if C is None else len(C), main_frames)
+        frag_list, merged = register_fragments(cfg, fragments, V, F, tree, target, out_dir, main=(main, cloud, reg))
+        data["fragments"] = frag_list
+        data["merged_cloud"] = str(merged) if merged is not None else None
     reg_path = write_json(out_dir / "registration.json", data)
     write_json(out_dir / "register.json", {k: v for k, v in data.items() if k != "history"})
     if reg.success:
         log.info("registered: scale %.4g, RMS %.3g mm, inliers %.0f%%, confidence %.2f", reg.scale, reg.rms_mm, 100 * reg.inlier_fraction, reg.confidence)
     else:
         log.warning("registration FAILED: %s", reg.failure_reason)
-    return RegisterResult(reg_path, aligned_path, reg.T_ct_from_cloud, reg.scale, reg.rms_mm, reg.inlier_fraction, reg.success, reg.confidence, reg.failure_reason)
+    return RegisterResult(reg_path, aligned_path, reg.T_ct_from_cloud, reg.scale, reg.rms_mm, reg.inlier_fraction,
+                          reg.success, reg.confidence, reg.failure_reason, frag_list, merged)
+
+
+def _register_one(cfg: RegisterConfig, P: np.ndarray, C: np.ndarray | None, V, F, tree, target, T_init,
+                  out_dir: Path) -> tuple[Registration, dict, Path, Path]:
+    """Register one cloud; write ``out_dir/aligned_cloud.ply`` (and nothing else); return the result."""
+    reg: Registration = register_points(P, tree, V, F, cfg, T_init=T_init, cameras=C, target=target)
+    data = reg.to_json()
+    aligned = sv.apply(reg.T_ct_from_cloud, P)
+    from pipeline._o3d import o3d
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(aligned))
+    aligned_path = out_dir / "aligned_cloud.ply"
+    with atomic_path(aligned_path) as tmp:
+        if not o3d.io.write_point_cloud(str(tmp), pcd):
+            raise OSError(f"could not write {aligned_path}")
+    return reg, data, aligned_path, out_dir / "registration.json"
+
+
+def _fragment_summary(fid: int, path: str, reg: Registration | None, n_points: int, n_cameras: int, frames: int,
+                      reason: str = "") -> dict:
+    if reg is None:
+        return {"id": fid, "path": path, "frames": frames, "points": n_points, "cameras": n_cameras,
+                "status": "no dense cloud", "success": False, "failure_reason": reason, "scale": None}
+    return {"id": fid, "path": path, "frames": frames, "points": n_points, "cameras": n_cameras,
+            "status": "registered" if reg.success else "failed", "success": bool(reg.success),
+            "failure_reason": reg.failure_reason, "scale": float(reg.scale), "rms_mm": float(reg.rms_mm),
+            "inlier_fraction": float(reg.inlier_fraction), "confidence": float(reg.confidence),
+            "search": reg.search, "T_ct_from_cloud": np.asarray(reg.T_ct_from_cloud).tolist()}
+
+
+def register_fragments(cfg: RegisterConfig, fragments: list[FragmentInput], V, F, tree, target, out_dir: Path, *,
+                       main: tuple[dict, Path, Registration]) -> tuple[list[dict], Path | None]:
+    """Register each further SfM fragment on its own (automatic search, its own scale) and merge
+    those that succeeded, the main model's cloud included, in the CT frame.
+
+    Each fragment's ``registration.json`` and ``aligned_cloud.ply`` go to ``out_dir/fragments/<k>/``.
+    A fragment that failed (or has no dense cloud) is listed with its reason and left out of
+    ``out_dir/merged_cloud.ply`` (points in CT mm, colours where the clouds had them, scalar
+    ``fragment`` = the fragment's id). Returns (the fragment list, fragment 0 first; the merged
+    cloud, None when no fragment registered).
+
+    The tracker prior, an initial transform and landmarks are in the main model's frame: they
+    apply to fragment 0 only.
+    """
+    main_entry, main_cloud, main_reg = main
+    entries = [main_entry]
+    merge: list[tuple[int, Path, np.ndarray]] = [(0, Path(main_cloud), main_reg.T_ct_from_cloud)] if main_reg.success else []
+    for f in fragments:
+        fdir = Path(out_dir) / "fragments" / str(f.id)
+        path = f"fragments/{f.id}"
+        if f.cloud is None or not Path(f.cloud).is_file():
+            why = f.reason or "the dense stage made no cloud for it"
+            log.warning("register: fragment %d not registered: %s", f.id, why)
+            entries.append(_fragment_summary(f.id, path, None, 0, 0, f.frames, why))
+            continue
+        try:
+            P = load_cloud(Path(f.cloud))
+            C = load_camera_centres(Path(f.cameras)) if f.cameras is not None and Path(f.cameras).is_file() else None
+        except InputError as exc:
+            log.warning("register: fragment %d not registered: %s", f.id, exc)
+            entries.append(_fragment_summary(f.id, path, None, 0, 0, f.frames, str(exc)))
+            continue
+        log.info("register: fragment %d (%d frames, %d points)", f.id, f.frames, len(P))
+        reg, data, aligned, reg_path = _register_one(cfg, P, C, V, F, tree, target, None, fdir)
+        data.update(cloud=str(f.cloud), fragment=f.id, n_points=int(len(P)), init="automatic",
+                    cameras=str(f.cameras) if C is not None else None, n_cameras=0 if C is None else int(len(C)))
+        write_json(reg_path, data)
+        entry = _fragment_summary(f.id, path, reg, len(P), 0 if C is None else len(C), f.frames)
+        entries.append(entry)
+        if reg.success:
+            log.info("register: fragment %d registered: scale %.4g, RMS %.3g mm", f.id, reg.scale, reg.rms_mm)
+            merge.append((f.id, Path(f.cloud), reg.T_ct_from_cloud))
+        else:
+            log.warning("register: fragment %d FAILED: %s", f.id, reg.failure_reason)
+    merged = _write_merged(Path(out_dir) / "merged_cloud.ply", merge) if merge else None
+    ok = [e["id"] for e in entries if e["success"]]
+    log.info("register: %d of %d fragments registered (%s)", len(ok), len(entries), ", ".join(map(str, ok)) or "none")
+    return entries, merged
+
+
+def _write_merged(path: Path, parts: list[tuple[int, Path, np.ndarray]]) -> Path:
+    """The clouds of ``parts`` (id, cloud, T_ct_from_cloud) mapped into CT mm, in one PLY."""
+    from pipeline.report.ply import read_ply, write_ply
+
+    xyz, rgb, nrm, ids = [], [], [], []
+    for fid, cloud, T in parts:
+        d = read_ply(cloud)
+        xyz.append(sv.apply(T, d.vertices))
+        n = len(d.vertices)
+        rgb.append(d.colors if d.colors is not None else np.full((n, 3), 160, np.uint8))
+        if d.normals is not None:
+            nn = d.normals @ T[:3, :3].T
+            nrm.append(nn / np.linalg.norm(nn, axis=1, keepdims=True).clip(1e-12))
+        else:
+            nrm.append(np.zeros((n, 3)))
+        ids.append(np.full(n, float(fid)))
+    return write_ply(path, np.concatenate(xyz), normals=np.concatenate(nrm), colors=np.concatenate(rgb).astype(np.uint8),
+                     scalars={"fragment": np.concatenate(ids)},
+                     comments=["units mm", "frame CT", "fragment id of the SfM fragment the point comes from"])

@@ -76,6 +76,23 @@ def metrics_table(metrics: dict, skip: tuple[str, ...] = ()) -> str:
     return "<table>" + "".join(rows) + "</table>"
 
 
+def table(header: list[str], rows: list[list], colors: list[str | None] | None = None) -> str:
+    """HTML table of ``rows`` (values formatted like the metrics); ``colors``: a swatch per row."""
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in ([""] if colors else []) + header)
+    out = [f"<table><tr>{head}</tr>"]
+    for i, r in enumerate(rows):
+        cells = []
+        if colors:
+            c = colors[i]
+            cells.append(f"<td><span style='display:inline-block;width:12px;height:12px;background:{c}'></span></td>"
+                         if c else "<td></td>")
+        for v in r:
+            cls = ' class="num"' if isinstance(v, (int, float)) and not isinstance(v, bool) else ""
+            cells.append(f"<td{cls}>{'' if v is None else html.escape(_fmt(v))}</td>")
+        out.append("<tr>" + "".join(cells) + "</tr>")
+    return "".join(out) + "</table>"
+
+
 def _png_tag(path: Path, caption: str) -> str:
     data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
     return (f'<figure style="display:inline-block;margin:0;vertical-align:top"><img src="data:image/png;base64,{data}" '
@@ -89,7 +106,8 @@ def _div(fig, div_id: str, width: int, height: int) -> str:
     )
 
 
-def figure_3d(*, mesh=None, cloud=None, surface=None, path=None, title_units: str = "mm", frame=None):
+def figure_3d(*, mesh=None, cloud=None, surface=None, path=None, title_units: str = "mm", frame=None,
+              fragments=None):
     """Plotly 3-D figure.
 
     Args:
@@ -100,6 +118,9 @@ def figure_3d(*, mesh=None, cloud=None, surface=None, path=None, title_units: st
         surface: dict(vertices, faces, values|None, colors|None, ...) shown as a toggleable trace.
         path: dict(centres (K,3), names list[str]).
         frame: (lo (3,), hi (3,)) axis ranges (see :func:`pipeline.report.stats.robust_frame`); None: all the data.
+        fragments: list of dict(points (N,3), color '#rrggbb', name, centres (K,3) or None): one
+            trace per SfM fragment in its own colour (and its camera path, dashed, same colour).
+            With fragments the ``cloud`` trace starts hidden (a legend click shows it).
     """
     import plotly.graph_objects as go
 
@@ -148,7 +169,18 @@ def figure_3d(*, mesh=None, cloud=None, surface=None, path=None, title_units: st
             marker = dict(size=2, color=[f"rgb({r},{g},{b})" for r, g, b in np.asarray(cloud["colors"], int)])
             hover = dict(hoverinfo="skip")
         traces.append(go.Scatter3d(x=p[:, 0], y=p[:, 1], z=p[:, 2], mode="markers", marker=marker,
-                                   name=cloud.get("name", "cloud"), **hover))
+                                   name=cloud.get("name", "cloud"), visible="legendonly" if fragments else True,
+                                   **hover))
+    for fr in fragments or []:
+        p = np.asarray(fr["points"], np.float32).reshape(-1, 3)
+        traces.append(go.Scatter3d(x=p[:, 0], y=p[:, 1], z=p[:, 2], mode="markers", name=fr["name"],
+                                   marker=dict(size=2, color=fr["color"]), hoverinfo="name"))
+        c = fr.get("centres")
+        if c is not None and len(c):
+            c = np.asarray(c, np.float32)
+            traces.append(go.Scatter3d(x=c[:, 0], y=c[:, 1], z=c[:, 2], mode="lines", showlegend=False,
+                                       name=f"{fr['name']}: camera path", hoverinfo="name",
+                                       line=dict(color=fr["color"], width=4, dash="dash")))
     if path is not None and len(path["centres"]):
         c = np.asarray(path["centres"], np.float32)
         traces.append(go.Scatter3d(x=c[:, 0], y=c[:, 1], z=c[:, 2], mode="lines+markers", name="camera path",
@@ -241,6 +273,7 @@ def build_html(
     notes: list[str] = (),
     extra: dict | None = None,
     alert: bool = False,
+    sections: list[tuple[str, str]] = (),
 ) -> str:
     """The whole page as a string (plotly.js inlined in the head)."""
     from plotly.offline import get_plotlyjs
@@ -256,6 +289,8 @@ def build_html(
         "<div id='side'>", _div(fighist, "hist", 460, 300),
         "<h3>Summary</h3>", metrics_table(main), "</div></div>",
     ]
+    for head, body in sections:  # (title, HTML made by this module, e.g. :func:`table`)
+        parts += [f"<section><h3>{html.escape(head)}</h3>", body, "</section>"]
     if notes:
         parts.append("<section><h3>What was measured</h3><ul>" +
                      "".join(f"<li class='note'>{html.escape(n)}</li>" for n in notes) + "</ul></section>")

@@ -45,6 +45,8 @@ class FragmentStats:
     """(P,) views per sparse point."""
     accepted: dict[str, float]
     """frame -> share of its field of view with accepted depth (from ``dense.json``)."""
+    dense_points: int | None = None
+    """Points of the fragment's dense cloud (``dense.json``), None without one."""
 
     def summary(self) -> dict:
         acc = list(self.accepted.values())
@@ -57,6 +59,7 @@ class FragmentStats:
             "mean_track_length": float(np.mean(self.track_lengths)) if len(self.track_lengths) else None,
             "median_track_length": float(np.median(self.track_lengths)) if len(self.track_lengths) else None,
             "dense": str(self.dense_dir) if self.dense_dir else None,
+            "dense_points": self.dense_points,
             "accepted_depth_fraction_median": float(np.median(acc)) if acc else None,
             "accepted_depth_fraction_min": float(np.min(acc)) if acc else None,
         }
@@ -87,11 +90,15 @@ def _model_stats(model_dir: Path) -> tuple[list[str], np.ndarray, np.ndarray, np
     return names, np.asarray(centres, np.float64).reshape(-1, 3), np.asarray(errs, np.float64), tl
 
 
-def _accepted(dense_dir: Path | None) -> dict[str, float]:
+def _accepted(dense_dir: Path | None) -> tuple[dict[str, float], int | None]:
+    """(frame -> accepted share of its field of view, points of the dense cloud) from ``dense.json``."""
     if dense_dir is None or not (dense_dir / "dense.json").is_file():
-        return {}
-    views = read_json(dense_dir / "dense.json").get("views") or []
-    return {v["name"]: float(v["accepted_fraction"]) for v in views if "accepted_fraction" in v}
+        return {}, None
+    info = read_json(dense_dir / "dense.json")
+    views = info.get("views") or []
+    n = info.get("num_points")
+    return {v["name"]: float(v["accepted_fraction"]) for v in views if "accepted_fraction" in v}, \
+        (int(n) if n is not None else None)
 
 
 def fragments(dirs: RunDirs) -> list[FragmentStats]:
@@ -107,7 +114,7 @@ def fragments(dirs: RunDirs) -> list[FragmentStats]:
     out = []
     if not listed:
         names, c, e, tl = _model_stats(dirs.sfm / "model")
-        return [FragmentStats(0, dirs.sfm / "model", dirs.dense, names, c, e, tl, _accepted(dirs.dense))]
+        return [FragmentStats(0, dirs.sfm / "model", dirs.dense, names, c, e, tl, *_accepted(dirs.dense))]
     main = max(range(len(listed)), key=lambda k: (listed[k].get("registered", 0), -k))
     for k, f in enumerate(listed):
         fid = int(f.get("id", k))
@@ -116,7 +123,7 @@ def fragments(dirs: RunDirs) -> list[FragmentStats]:
         if dense is not None and not (dense / "dense.json").is_file():
             dense = None
         names, c, e, tl = _model_stats(model)
-        out.append(FragmentStats(fid, model, dense, names, c, e, tl, _accepted(dense)))
+        out.append(FragmentStats(fid, model, dense, names, c, e, tl, *_accepted(dense)))
     return out
 
 

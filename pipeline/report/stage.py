@@ -8,6 +8,7 @@ report shows the reconstruction alone, in SfM units.
 
 from __future__ import annotations
 
+import html
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -213,7 +214,8 @@ def run(
         ct = read_ply(require_file(ct_mesh, "CT mesh"))
         if ct.faces is None or len(ct.faces) == 0:
             raise InputError(f"{ct_mesh} has no triangles; the CT target must be a surface mesh (PLY, mm)")
-        res = _run_ct(cfg, out_dir, cloud_data, surf_data, centres, names, reg, ct, Path(ct_mesh), extra_metrics)
+        res = _run_ct(cfg, out_dir, cloud_data, surf_data, centres, names, reg, ct, Path(ct_mesh), extra_metrics,
+                      reg_dir=Path(registration).parent if registration is not None else None, run_dirs=run_dirs)
     res.seconds = time.perf_counter() - t0
     summary = {k: (str(v) if isinstance(v, Path) else [str(x) for x in v] if isinstance(v, list) else v)
                for k, v in asdict(res).items()}
@@ -237,7 +239,93 @@ def _merge_extra(metrics: dict, extra: dict | None) -> None:
         metrics[f"extra_{k}" if k in metrics else k] = v
 
 
-def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, ct: PlyData, ct_path, extra):
+FRAGMENT_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22",
+                    "#7f7f7f", "#ff7f0e")
+"""One colour per SfM fragment (by id) in the 3-D view and the fragment table."""
+
+
+def fragment_colour(fid: int) -> str:
+    return FRAGMENT_COLOURS[int(fid) % len(FRAGMENT_COLOURS)]
+
+
+def _ct_fragments(cfg, reg: dict, reg_dir: Path | None, run_dirs, V, F, N, tree, areas, main_pts, main_signed,
+                  main_path) -> dict | None:
+    """The fragments of a CT run (``registration.json["fragments"]``, more than one): per fragment
+    its registration verdict and, for those that registered, its cloud's distances to the CT; the
+    registered fragments together (``merged``: coverage and distances). None with one model.
+
+    Fragment 0 is the main cloud (already mapped); fragment k's points are the register stage's
+    ``fragments/<k>/aligned_cloud.ply`` (CT mm), its camera path the sfm stage's
+    ``fragments/<k>/cameras.json`` mapped by its own ``T_ct_from_cloud``.
+    """
+    listed = reg.get("fragments") or []
+    if len(listed) < 2:
+        return None
+    rows, figs, all_pts, all_signed = [], [], [], []
+    per = max(1000, cfg.html_max_points // max(1, sum(bool(e.get("success")) for e in listed)))
+    for e in listed:
+        fid = int(e["id"])
+        row = {k: e.get(k) for k in ("id", "frames", "points", "cameras", "status", "success", "scale", "rms_mm",
+                                     "inlier_fraction", "confidence", "failure_reason")}
+        rows.append(row)
+        if not e.get("success"):
+            continue
+        T = np.asarray(e["T_ct_from_cloud"], np.float64)
+        if e.get("path") == ".":
+            pts, signed, cams = main_pts, main_signed, main_path
+        else:
+            aligned = (reg_dir / e["path"] / "aligned_cloud.ply") if reg_dir is not None else None
+            if aligned is None or not aligned.is_file():
+                row["status"] = "registered, aligned cloud missing"
+                log.warning("fragment %d: %s not found; not shown", fid, aligned)
+                continue
+            pts = read_ply(aligned).vertices
+            signed, _, _ = signed_distances(pts, V, F, N, tree=tree)
+            cams = None
+            sfm = getattr(run_dirs, "sfm", None)
+            if sfm is not None and (Path(sfm) / e["path"] / "cameras.json").is_file():
+                cams = apply_similarity(T, load_cameras(Path(sfm) / e["path"] / "cameras.json")[0])
+        dm = distance_metrics(signed, cfg.inlier_threshold_mm)
+        row["cloud_to_ct"] = {k: dm[k] for k in ("median_mm", "rms_mm", "p95_mm", "inlier_fraction")}
+        all_pts.append(pts)
+        all_signed.append(signed)
+        sub = _subsample(len(pts), per, fid)
+        figs.append(dict(points=pts[sub], color=fragment_colour(fid), centres=cams,
+                         name=f"fragment {fid}: {e.get('frames')} frames, scale {e['scale']:.3g}"))
+    merged = None
+    if all_pts:
+        P = np.concatenate(all_pts)
+        d = np.concatenate(all_signed)
+        cov = coverage_distances(P, V, float(cfg.max_distance_mm))
+        dm = distance_metrics(d, cfg.inlier_threshold_mm)
+        merged = {"fragments": [r["id"] for r in rows if r.get("cloud_to_ct")], "points": int(len(P)),
+                  **{k: dm[k] for k in ("median_mm", "rms_mm", "p95_mm", "inlier_fraction")},
+                  "coverage_percent": coverage_metrics(cov, areas, cfg.coverage_threshold_mm)["coverage_percent"]}
+    return {"rows": rows, "figs": figs, "merged": merged}
+
+
+def _fragment_section(frag: dict) -> tuple[str, str]:
+    from pipeline.report import html as H
+
+    rows = []
+    for r in frag["rows"]:
+        c = r.get("cloud_to_ct") or {}
+        rows.append([r["id"], r.get("frames"), r.get("points"), r.get("scale"), r.get("status"),
+                     r.get("rms_mm") if r.get("success") else None, c.get("median_mm"), c.get("p95_mm"),
+                     r.get("failure_reason") or ""])
+    m = frag["merged"]
+    note = ("Each SfM fragment has its own frame and scale and is registered to the CT on its own; "
+            "only those that registered are drawn in the 3-D view and merged. ")
+    note += (f"Merged ({', '.join(map(str, m['fragments']))}): {m['points']} points, median {m['median_mm']:.3g} mm, "
+             f"coverage {m['coverage_percent']:.1f} % of the CT." if m else "No fragment registered.")
+    body = H.table(["fragment", "frames", "points", "scale (mm per SfM unit)", "registration", "registration RMS (mm)",
+                    "median |d| to CT (mm)", "p95 |d| (mm)", "why it failed"], rows,
+                   colors=[fragment_colour(r["id"]) if r.get("cloud_to_ct") else None for r in frag["rows"]])
+    return "SfM fragments", body + f"<p class='note'>{html.escape(note)}</p>"
+
+
+def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, ct: PlyData, ct_path, extra,
+            reg_dir: Path | None = None, run_dirs=None):
     from pipeline.report import html as H
     from pipeline.report import render as R
 
@@ -335,6 +423,7 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
     hist_csv = _write_histogram_csv(out_dir / "histogram.csv", "signed_distance_mm", hist)
 
     path_ct = apply_similarity(T, centres) if len(centres) else centres
+    frag = _ct_fragments(cfg, reg, reg_dir, run_dirs, V, F, N, tree, areas, pts, signed, path_ct) if reg else None
     metrics = {
         "mode": "ct",
         "units": "mm",
@@ -370,6 +459,15 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
         "registration_success": None if reg is None else reg.get("success"),
         "histogram": {"quantity": "signed_distance_mm", "bin_mm": cfg.histogram_bin_mm, "range_mm": [-maxd, maxd]},
     }
+    if frag is not None:
+        n_ok = sum(bool(r.get("success")) for r in frag["rows"])
+        metrics["fragments_registered"] = f"{n_ok} of {len(frag['rows'])}"
+        metrics["fragments"] = frag["rows"]
+        metrics["merged"] = frag["merged"]
+        metrics["measured"]["fragments"] = (
+            "the main numbers are of fragment 0 (the largest SfM model); each further fragment is registered "
+            "on its own; 'merged' = the fragments that registered, together: distances of their points to the CT "
+            "and the CT area they cover")
     _merge_extra(metrics, extra)
 
     # ---- PNGs
@@ -409,7 +507,8 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
                   alt_label="CT signed error (cloud colour scale; grey: no point)"),
         cloud=dict(points=pts[subh], values=signed[subh], cmin=-crange, cmax=crange, colorscale=SIGNED_CMAP[1],
                    label="signed distance (mm)", name=f"cloud ({len(subh)} of {len(pts)} points)"),
-        surface=surf_fig, path=dict(centres=path_ct, names=names) if len(centres) else None,
+        surface=surf_fig, path=dict(centres=path_ct, names=names) if len(centres) and frag is None else None,
+        fragments=frag["figs"] if frag is not None else None,
     )
     fighist = H.figure_histogram(hist, xlabel="signed distance to CT (mm)", threshold=cfg.inlier_threshold_mm,
                                  title="Cloud to CT, signed distance")
@@ -418,16 +517,19 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
     if failed:
         log.warning("registration.json says the registration failed (%s); the error map is not meaningful",
                     reg.get("failure_reason") or reg.get("reason") or "no reason given")
+    what = "REGISTRATION FAILED" if frag is None else "FRAGMENT 0 REGISTRATION FAILED"
     page = H.build_html(
         title="endorecon report: reconstruction vs CT",
-        subtitle=(f"REGISTRATION FAILED ({reg.get('failure_reason') or reg.get('reason') or 'no reason given'}): "
+        subtitle=(f"{what} ({reg.get('failure_reason') or reg.get('reason') or 'no reason given'}): "
                   "distances below are not meaningful. " if failed else "")
+                 + (f"fragments registered: {metrics['fragments_registered']}; " if frag is not None else "")
                  + f"{len(pts)} points, {len(V)} CT vertices; CT frame, mm; scale {scale:.4g}; "
                  f"RMS {dm['rms_mm']:.3g} mm, coverage {cm['coverage_percent']:.1f} %",
         alert=failed,
         fig3d=fig3d, fighist=fighist, metrics=metrics,
         main_keys=["mean_mm", "median_mm", "rms_mm", "p95_mm", "max_mm", "inlier_fraction", "coverage_percent",
-                   "scale", "registration_success", "frame", "units"],
+                   "scale", "registration_success", "fragments_registered", "frame", "units"],
+        sections=[_fragment_section(frag)] if frag is not None else (),
         history=hist_fig, pngs=pngs,
         notes=[f"{k}: {v}" for k, v in metrics["measured"].items()] + [SIGN_CONVENTION,
                f"Colours: cloud red = lumen side, green = on the wall, blue = behind it (+-{crange} mm);"
