@@ -71,21 +71,9 @@ class GroundTruth:
         return self.T_ct_from_camera[:, :3, 3].copy()
 
 
-def run(cfg: PhantomConfig, *, out_dir: Path, mesh: list[Path] | None = None, mesh_units: str = "mm") -> PhantomResult:
-    """Generate a phantom into ``out_dir`` (files written atomically; see the README section).
-
-    Args:
-        cfg: every parameter (``cfg.seed`` makes it deterministic).
-        out_dir: output folder (created).
-        mesh: optional surface files (entry first) used instead of the procedural airway.
-        mesh_units: units of ``mesh`` ('mm', 'cm', 'm').
-    """
-    t_start = time.perf_counter()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    ecfg = cfg.endoscope
-    if ecfg.frames < 1:
-        raise InputError("phantom needs at least 1 frame (--frames N)")
+def _anatomy(cfg: PhantomConfig, mesh: list[Path] | None, mesh_units: str):
+    """The phantom's surface: the given mesh files, or the procedural airway or nasal cavity, with
+    its camera centreline (recomputed through the air when ``path.air_path``)."""
     if mesh:
         airway = load_airway_mesh([Path(m) for m in mesh], mesh_units, cfg=cfg.airway)
     elif cfg.anatomy == "nasal":
@@ -101,12 +89,13 @@ def run(cfg: PhantomConfig, *, out_dir: Path, mesh: list[Path] | None = None, me
 
         airway.centerline_mm = air_path(airway.vertices_mm, airway.faces, airway.centerline_mm[0],
                                         min_clearance_mm=max(cfg.path.min_clearance_mm, 1.0), voxel_mm=0.6)
-    intr = make_intrinsics(ecfg)
-    poses = camera_path(airway, cfg.path, ecfg.frames, cfg.seed)
-    texture = MucosaTexture(cfg.texture, cfg.seed)
-    renderer = Renderer(airway, intr, ecfg, texture, cfg.seed)
+    return airway
 
-    names = [f"{i:05d}.png" for i in range(ecfg.frames)]
+
+def _render_frames(cfg: PhantomConfig, renderer: Renderer, poses: np.ndarray, names: list[str], out_dir: Path):
+    """Render every pose into ``frames/`` (and ``video.mp4``); returns the depth ``(N,H,W)`` mm,
+    validity, exposures and the wall-clock and CPU seconds spent rendering."""
+    ecfg = cfg.endoscope
     h, w = ecfg.height, ecfg.width
     depth = np.zeros((ecfg.frames, h, w), np.float32)
     valid = np.zeros((ecfg.frames, h, w), bool)
@@ -131,6 +120,47 @@ def run(cfg: PhantomConfig, *, out_dir: Path, mesh: list[Path] | None = None, me
     finally:
         if writer is not None:
             writer.abort()
+    return depth, valid, exposures, t_render, cpu_render
+
+
+def _write_ct_volume(cfg: PhantomConfig, airway, out_dir: Path) -> tuple[Path, dict]:
+    """The phantom's CT volume ``ct.nii.gz`` and its description for ``phantom.json``."""
+    from pipeline.phantom.ct_volume import make_ct
+
+    t0 = time.perf_counter()
+    vol = make_ct(airway, cfg.ct, cfg.seed)
+    ct_path = vol.save(out_dir / "ct.nii.gz")
+    ct_info = {"origin_mm": vol.origin_mm.tolist(), "spacing_mm": [vol.voxel_mm] * 3,
+               "shape_xyz": list(vol.hu.shape[::-1]), "direction": "identity",
+               "iso_hu": -400.0, "seconds": round(time.perf_counter() - t0, 2),
+               "convention": "SimpleITK physical coordinates = mesh frame (mm); nibabel RAS negates x, y"}
+    return ct_path, ct_info
+
+
+def run(cfg: PhantomConfig, *, out_dir: Path, mesh: list[Path] | None = None, mesh_units: str = "mm") -> PhantomResult:
+    """Generate a phantom into ``out_dir`` (files written atomically; see the README section).
+
+    Args:
+        cfg: every parameter (``cfg.seed`` makes it deterministic).
+        out_dir: output folder (created).
+        mesh: optional surface files (entry first) used instead of the procedural airway.
+        mesh_units: units of ``mesh`` ('mm', 'cm', 'm').
+    """
+    t_start = time.perf_counter()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ecfg = cfg.endoscope
+    if ecfg.frames < 1:
+        raise InputError("phantom needs at least 1 frame (--frames N)")
+    airway = _anatomy(cfg, mesh, mesh_units)
+    intr = make_intrinsics(ecfg)
+    poses = camera_path(airway, cfg.path, ecfg.frames, cfg.seed)
+    texture = MucosaTexture(cfg.texture, cfg.seed)
+    renderer = Renderer(airway, intr, ecfg, texture, cfg.seed)
+
+    names = [f"{i:05d}.png" for i in range(ecfg.frames)]
+    h, w = ecfg.height, ecfg.width
+    depth, valid, exposures, t_render, cpu_render = _render_frames(cfg, renderer, poses, names, out_dir)
     render_fps = ecfg.frames / max(t_render, 1e-9)
 
     intr_path = save_intrinsics(out_dir / "intrinsics.yaml", intr)
@@ -149,18 +179,7 @@ def run(cfg: PhantomConfig, *, out_dir: Path, mesh: list[Path] | None = None, me
     depth_path = save_npz(gt / "depth.npz", depth_mm=depth, valid=valid)
     with atomic_path(gt / "centerline_mm.npy") as tmp:
         np.save(tmp, airway.centerline_mm)
-    ct_path = None
-    ct_info = {}
-    if cfg.write_ct:
-        from pipeline.phantom.ct_volume import make_ct
-
-        t0 = time.perf_counter()
-        vol = make_ct(airway, cfg.ct, cfg.seed)
-        ct_path = vol.save(out_dir / "ct.nii.gz")
-        ct_info = {"origin_mm": vol.origin_mm.tolist(), "spacing_mm": [vol.voxel_mm] * 3,
-                   "shape_xyz": list(vol.hu.shape[::-1]), "direction": "identity",
-                   "iso_hu": -400.0, "seconds": round(time.perf_counter() - t0, 2),
-                   "convention": "SimpleITK physical coordinates = mesh frame (mm); nibabel RAS negates x, y"}
+    ct_path, ct_info = _write_ct_volume(cfg, airway, out_dir) if cfg.write_ct else (None, {})
     centres = poses[:, :3, 3]
     from pipeline.phantom.anatomy import _Closest
 
