@@ -143,6 +143,21 @@ def view_change(prev: np.ndarray, cur: np.ndarray, mask: np.ndarray | None, dis)
     return float(np.median(mag) / w), consistent
 
 
+def _drop_stationary(cand: list[int], step: np.ndarray, minimum: float, dropped: dict[int, str], why) -> list[int]:
+    """Keep a candidate only when ``step`` accumulated since the last kept frame (the sum of the
+    consecutive differences, ``step[0]`` ignored) reaches ``minimum``; the others go to
+    ``dropped`` with ``why(moved, last_kept)``."""
+    cum = np.concatenate([[0.0], np.cumsum(step[1:])])
+    keep = [cand[0]]
+    for i in cand[1:]:
+        moved = cum[i] - cum[keep[-1]]
+        if moved < minimum:
+            dropped[i] = why(moved, keep[-1])
+        else:
+            keep.append(i)
+    return keep
+
+
 def select_keyframes(
     sharp: np.ndarray, motion: np.ndarray, cfg: FramesConfig, change: np.ndarray | None = None
 ) -> tuple[list[int], dict[int, str]]:
@@ -174,26 +189,11 @@ def select_keyframes(
                 keep.append(i)
         cand = keep
     if cfg.min_motion_px > 0 and len(cand) > 1:
-        cum = np.concatenate([[0.0], np.cumsum(motion[1:])])
-        keep = [cand[0]]
-        for i in cand[1:]:
-            # motion accumulated since the last kept frame (sum of consecutive differences)
-            moved = cum[i] - cum[keep[-1]]
-            if moved < cfg.min_motion_px:
-                dropped[i] = f"no motion ({moved:.2f} < {cfg.min_motion_px} grey levels since {keep[-1]})"
-            else:
-                keep.append(i)
-        cand = keep
+        cand = _drop_stationary(cand, motion, cfg.min_motion_px, dropped, lambda moved, last: (
+            f"no motion ({moved:.2f} < {cfg.min_motion_px} grey levels since {last})"))
     if change is not None and cfg.min_view_change > 0 and len(cand) > 1:
-        cum = np.concatenate([[0.0], np.cumsum(change[1:])])
-        keep = [cand[0]]
-        for i in cand[1:]:
-            moved = cum[i] - cum[keep[-1]]
-            if moved < cfg.min_view_change:
-                dropped[i] = f"view barely changed ({moved:.4f} < {cfg.min_view_change} of the width since {keep[-1]})"
-            else:
-                keep.append(i)
-        cand = keep
+        cand = _drop_stationary(cand, change, cfg.min_view_change, dropped, lambda moved, last: (
+            f"view barely changed ({moved:.4f} < {cfg.min_view_change} of the width since {last})"))
     if cfg.max_frames > 0 and len(cand) > cfg.max_frames and cfg.stride <= 1:
         step = motion if change is None else change
         cum = np.concatenate([[0.0], np.cumsum(step[1:])])
