@@ -53,15 +53,9 @@ def _split(line: str) -> list[str]:
     return [t for t in re.split(r"[,;\t ]+", line.strip()) if t != ""]
 
 
-def read_tracker_csv(path: str | Path, units: str = "mm") -> TrackerPoses:
-    """Read a tracker pose file (see the module docstring); :class:`InputError` naming the file and line."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"tracker file {path} not found; pass --tracker poses.csv")
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except UnicodeDecodeError as exc:
-        raise InputError(f"tracker file {path} is not a text CSV ({exc.reason}); export the poses as CSV") from exc
+def _parse_lines(path: Path, lines: list[str], units: str):
+    """The header (lower case), the numeric rows with their 1-based line numbers, and the units
+    (a ``# units: cm`` comment overrides ``units``)."""
     header: list[str] | None = None
     rows: list[list[float]] = []
     line_numbers: list[int] = []
@@ -86,6 +80,47 @@ def read_tracker_csv(path: str | Path, units: str = "mm") -> TrackerPoses:
         except ValueError as exc:
             raise InputError(f"tracker file {path} line {no}: not a number ({exc}); fix or remove the line") from exc
         line_numbers.append(no)
+    return header, rows, line_numbers, units
+
+
+def _poses(path: Path, A: np.ndarray, col: dict[str, int], kind: str, scale: float, line_numbers: list[int]) -> np.ndarray:
+    """``(N, 4, 4)`` rigid poses (translation in mm) from the quaternion or matrix columns of ``A``."""
+    n = len(A)
+    T = np.tile(np.eye(4), (n, 1, 1))
+    if kind == "quaternion":
+        q = A[:, [col["qx"], col["qy"], col["qz"], col["qw"]]]  # scipy is scalar-last
+        norm = np.linalg.norm(q, axis=1)
+        off = np.abs(norm - 1.0) > 0.01
+        if off.any():
+            i = int(np.argmax(off))
+            raise InputError(f"tracker file {path} line {line_numbers[i]}: quaternion norm {norm[i]:.4f} is not 1 "
+                             "(columns qw,qx,qy,qz must form a unit quaternion)")
+        T[:, :3, :3] = Rotation.from_quat(q / norm[:, None]).as_matrix()
+        T[:, :3, 3] = A[:, [col["x"], col["y"], col["z"]]] * scale
+        return T
+    for r in range(3):
+        for c in range(4):
+            T[:, r, c] = A[:, col[f"m{r}{c}"]]
+    T[:, :3, 3] *= scale
+    for i in range(n):
+        problem = rigid_problem(T[i]) if all(f"m3{c}" not in col for c in range(4)) else rigid_problem(
+            np.vstack([T[i, :3], A[i, [col[f"m3{c}"] for c in range(4)]]]))
+        if problem:
+            raise InputError(f"tracker file {path} line {line_numbers[i]}: the pose is not rigid ({problem}); "
+                             "the m00..m22 block must be a rotation")
+    return T
+
+
+def read_tracker_csv(path: str | Path, units: str = "mm") -> TrackerPoses:
+    """Read a tracker pose file (see the module docstring); :class:`InputError` naming the file and line."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"tracker file {path} not found; pass --tracker poses.csv")
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except UnicodeDecodeError as exc:
+        raise InputError(f"tracker file {path} is not a text CSV ({exc.reason}); export the poses as CSV") from exc
+    header, rows, line_numbers, units = _parse_lines(path, lines, units)
     if units not in UNIT_TO_MM:
         raise InputError(f"tracker file {path}: units {units!r} unknown; use mm, cm or m (tracker.units or '# units: mm')")
     expected = "a header line such as 'time_s,x,y,z,qw,qx,qy,qz' or 'frame,m00,...,m33'"
@@ -115,30 +150,7 @@ def read_tracker_csv(path: str | Path, units: str = "mm") -> TrackerPoses:
     key_kind = "frame" if tcol == "frame" else "time"
     if key_kind == "frame" and not np.all(keys == np.round(keys)):
         raise InputError(f"tracker file {path}: the frame column must hold integer frame indices")
-    n = len(A)
-    T = np.tile(np.eye(4), (n, 1, 1))
-    scale = UNIT_TO_MM[units]
-    if kind == "quaternion":
-        q = A[:, [col["qx"], col["qy"], col["qz"], col["qw"]]]  # scipy is scalar-last
-        norm = np.linalg.norm(q, axis=1)
-        off = np.abs(norm - 1.0) > 0.01
-        if off.any():
-            i = int(np.argmax(off))
-            raise InputError(f"tracker file {path} line {line_numbers[i]}: quaternion norm {norm[i]:.4f} is not 1 "
-                             "(columns qw,qx,qy,qz must form a unit quaternion)")
-        T[:, :3, :3] = Rotation.from_quat(q / norm[:, None]).as_matrix()
-        T[:, :3, 3] = A[:, [col["x"], col["y"], col["z"]]] * scale
-    else:
-        for r in range(3):
-            for c in range(4):
-                T[:, r, c] = A[:, col[f"m{r}{c}"]]
-        T[:, :3, 3] *= scale
-        for i in range(n):
-            problem = rigid_problem(T[i]) if all(f"m3{c}" not in col for c in range(4)) else rigid_problem(
-                np.vstack([T[i, :3], A[i, [col[f"m3{c}"] for c in range(4)]]]))
-            if problem:
-                raise InputError(f"tracker file {path} line {line_numbers[i]}: the pose is not rigid ({problem}); "
-                                 "the m00..m22 block must be a rotation")
+    T = _poses(path, A, col, kind, UNIT_TO_MM[units], line_numbers)
     order = np.argsort(keys, kind="stable")
     keys, T = keys[order], T[order]
     dup = np.diff(keys) <= 0
