@@ -32,6 +32,66 @@ def lumen_votes(vertices: np.ndarray, faces: np.ndarray, face_ids: np.ndarray) -
     return np.where(hit, 1, -1)
 
 
+def _merge_and_drop_degenerate(V: np.ndarray, F: np.ndarray, extent: float, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Merge coinciding vertices, drop degenerate and duplicate faces, then unreferenced vertices."""
+    # merge vertices that coincide to ~1e-9 of the extent (STL stores each triangle's corners)
+    q = np.round(V / (extent * 1e-9)).astype(np.int64)
+    _, first, inverse = np.unique(q, axis=0, return_index=True, return_inverse=True)
+    V = V[first]
+    F = inverse.reshape(-1)[F]
+    # degenerate (repeated corner or zero area) and duplicate faces
+    ok = (F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])
+    tri = V[F]
+    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    ok &= area2 > (extent * 1e-9) ** 2
+    F = F[ok]
+    if len(F):
+        _, uniq = np.unique(np.sort(F, axis=1), axis=0, return_index=True)
+        F = F[np.sort(uniq)]
+    if len(F) == 0:
+        raise InputError(f"{name}: no non-degenerate triangles left after cleaning; re-export the surface")
+    used = np.unique(F)
+    remap = np.full(len(V), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return V[used], remap[F]
+
+
+def _check_manifold(F: np.ndarray, max_nonmanifold_fraction: float, name: str) -> int:
+    """Number of edges shared by more than two faces; :class:`InputError` above the allowed fraction."""
+    edges = np.sort(np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    n_nonmanifold = int((counts > 2).sum())
+    if n_nonmanifold > max_nonmanifold_fraction * len(counts):
+        raise InputError(
+            f"{name}: {n_nonmanifold} of {len(counts)} edges are shared by more than two faces "
+            "(non-manifold beyond repair); remesh the surface (e.g. MeshLab) and retry"
+        )
+    return n_nonmanifold
+
+
+def _orient_components(V: np.ndarray, F: np.ndarray, labels: np.ndarray, *, orient_rays: int, orient: bool,
+                       seed: int) -> tuple[int, int]:
+    """Flip, in place in ``F``, each connected component whose ray votes say it faces the tissue
+    (up to ``orient_rays`` faces per component cast against the whole mesh); returns
+    ``(components, flipped components)``. With ``orient=False`` nothing is cast or flipped."""
+    rng = np.random.default_rng(seed)
+    flipped = 0
+    n_comp = int(labels.max()) + 1 if len(labels) else 0
+    picks, owner = [], []
+    for c in range(n_comp):
+        ids = np.flatnonzero(labels == c)
+        sel = ids if len(ids) <= orient_rays else rng.choice(ids, orient_rays, replace=False)
+        picks.append(sel)
+        owner.append(np.full(len(sel), c))
+    votes = lumen_votes(V, F, np.concatenate(picks)) if orient else np.ones(sum(map(len, picks)))
+    owner = np.concatenate(owner)
+    for c in range(n_comp):
+        if votes[owner == c].sum() < 0:
+            F[labels == c] = F[labels == c][:, ::-1]
+            flipped += 1
+    return n_comp, flipped
+
+
 def clean_mesh(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -63,55 +123,13 @@ def clean_mesh(
     extent = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0))) if len(V) else 0.0
     if extent <= 0:
         raise InputError(f"{name}: all vertices coincide; the mesh is empty or degenerate")
-    # merge vertices that coincide to ~1e-9 of the extent (STL stores each triangle's corners)
-    q = np.round(V / (extent * 1e-9)).astype(np.int64)
-    _, first, inverse = np.unique(q, axis=0, return_index=True, return_inverse=True)
-    V = V[first]
-    F = inverse.reshape(-1)[F]
-    # degenerate (repeated corner or zero area) and duplicate faces
-    ok = (F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])
-    tri = V[F]
-    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    ok &= area2 > (extent * 1e-9) ** 2
-    F = F[ok]
-    if len(F):
-        _, uniq = np.unique(np.sort(F, axis=1), axis=0, return_index=True)
-        F = F[np.sort(uniq)]
-    if len(F) == 0:
-        raise InputError(f"{name}: no non-degenerate triangles left after cleaning; re-export the surface")
-    used = np.unique(F)
-    remap = np.full(len(V), -1, np.int64)
-    remap[used] = np.arange(len(used))
-    V, F = V[used], remap[F]
-    # non-manifold edges
-    edges = np.sort(np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
-    n_nonmanifold = int((counts > 2).sum())
-    if n_nonmanifold > max_nonmanifold_fraction * len(counts):
-        raise InputError(
-            f"{name}: {n_nonmanifold} of {len(counts)} edges are shared by more than two faces "
-            "(non-manifold beyond repair); remesh the surface (e.g. MeshLab) and retry"
-        )
+    V, F = _merge_and_drop_degenerate(V, F, extent, name)
+    n_nonmanifold = _check_manifold(F, max_nonmanifold_fraction, name)
     mesh = trimesh.Trimesh(V, F, process=False)
     trimesh.repair.fix_winding(mesh)
     F = np.asarray(mesh.faces, dtype=np.int64)
-    # orientation per connected component, by ray votes against the whole mesh
     labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(F))
-    rng = np.random.default_rng(seed)
-    flipped = 0
-    n_comp = int(labels.max()) + 1 if len(labels) else 0
-    picks, owner = [], []
-    for c in range(n_comp):
-        ids = np.flatnonzero(labels == c)
-        sel = ids if len(ids) <= orient_rays else rng.choice(ids, orient_rays, replace=False)
-        picks.append(sel)
-        owner.append(np.full(len(sel), c))
-    votes = lumen_votes(V, F, np.concatenate(picks)) if orient else np.ones(sum(map(len, picks)))
-    owner = np.concatenate(owner)
-    for c in range(n_comp):
-        if votes[owner == c].sum() < 0:
-            F[labels == c] = F[labels == c][:, ::-1]
-            flipped += 1
+    n_comp, flipped = _orient_components(V, F, labels, orient_rays=orient_rays, orient=orient, seed=seed)
     info = {
         "merged_vertices": int(n_v0 - len(V)),
         "dropped_faces": int(n_f0 - len(F)),
