@@ -232,6 +232,59 @@ def _readme(res: SlicerExport, source: str, ct_space: str, ct_hint: str) -> str:
     return "\n".join(lines)
 
 
+def _write_models(run_dir: Path, out_dir: Path, T_lps_from_ct: np.ndarray) -> dict[str, Path]:
+    """The report's error map, aligned cloud and surface in LPS mm, and the unaligned dense cloud,
+    as VTP models in ``out_dir``; a missing report file is a warning. Returns name -> path."""
+    from pipeline.io.ply import read_ply
+    from pipeline.report.vtk import write_vtp_polydata
+
+    models: dict[str, Path] = {}
+    rep = run_dir / "report"
+    to_lps = lambda v: apply(T_lps_from_ct, v)  # noqa: E731
+    for name in ("ct_errormap.vtp", "aligned_cloud.vtp"):
+        src = rep / name
+        if not src.is_file():
+            log.warning("%s not found; run the report stage for the %s model", src, name)
+            continue
+        pts, faces, data = read_vtp_polydata(src)
+        normals = data.pop("Normals", None)
+        if normals is not None:
+            normals = normals @ T_lps_from_ct[:3, :3].T
+        models[name] = write_vtp_polydata(out_dir / name, to_lps(pts), faces, normals=normals,
+                                          point_scalars={k: v for k, v in data.items() if v.ndim == 1})
+    surf = rep / "aligned_surface.ply"
+    if surf.is_file():
+        s = read_ply(surf)
+        n = None if s.normals is None else s.normals @ T_lps_from_ct[:3, :3].T
+        scalars = dict(s.scalars)
+        if "distance_mm" in scalars:  # the active scalar first
+            scalars = {"distance_mm": scalars.pop("distance_mm"), **scalars}
+        models["aligned_surface.vtp"] = write_vtp_polydata(out_dir / "aligned_surface.vtp", to_lps(s.vertices), s.faces,
+                                                           normals=n, point_scalars=scalars)
+    cloud = run_dir / "dense" / "cloud.ply"
+    if cloud.is_file():
+        c = read_ply(cloud)
+        models["cloud_unaligned.vtp"] = write_vtp_polydata(out_dir / "cloud_unaligned.vtp", c.vertices, None,
+                                                           normals=c.normals, point_scalars=dict(c.scalars))
+    return models
+
+
+def _write_trajectory_csv(path: Path, traj: list[dict], T_lps_from_camera: np.ndarray) -> Path:
+    """``trajectory.csv``: per keyframe its camera centre (LPS mm) and orientation quaternion."""
+    from scipy.spatial.transform import Rotation
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["frame", "source_index", "x_lps_mm", "y_lps_mm", "z_lps_mm", "qw", "qx", "qy", "qz"])
+    if len(T_lps_from_camera):
+        # R_lps_from_camera (diag(-1, -1, 1) is a rotation, so a RAS CT still gives a rotation)
+        q = Rotation.from_matrix(T_lps_from_camera[:, :3, :3]).as_quat()
+        for f, T, qq in zip(traj, T_lps_from_camera, q):
+            w.writerow([f["name"], "" if f["source_index"] is None else f["source_index"],
+                        *(f"{v:.6f}" for v in T[:3, 3]), *(f"{v:.9f}" for v in (qq[3], qq[0], qq[1], qq[2]))])
+    return write_text(path, buf.getvalue())
+
+
 def export_slicer(run_dir: str | Path, out_dir: str | Path, *, ct_space: str = "auto") -> SlicerExport:
     """Write the Slicer files of a registered run into ``out_dir`` (see the module docstring).
 
@@ -243,11 +296,6 @@ def export_slicer(run_dir: str | Path, out_dir: str | Path, *, ct_space: str = "
     Raises:
         UserError: no (successful) registration in the run, or a bad ``ct_space``.
     """
-    from scipy.spatial.transform import Rotation
-
-    from pipeline.io.ply import read_ply
-    from pipeline.report.vtk import write_vtp_polydata
-
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     if not run_dir.is_dir():
         raise UserError(f"run folder {run_dir} not found; pass the --out folder of `endorecon run`")
@@ -268,34 +316,7 @@ def export_slicer(run_dir: str | Path, out_dir: str | Path, *, ct_space: str = "
     out_dir.mkdir(parents=True, exist_ok=True)
     res = SlicerExport(out_dir, write_itk_transform(out_dir / "cloud_to_ct.h5", invert(T_lps_from_cloud)), T_lps_from_cloud)
 
-    rep = run_dir / "report"
-    to_lps = lambda v: apply(T_lps_from_ct, v)  # noqa: E731
-    for name in ("ct_errormap.vtp", "aligned_cloud.vtp"):
-        src = rep / name
-        if not src.is_file():
-            log.warning("%s not found; run the report stage for the %s model", src, name)
-            continue
-        pts, faces, data = read_vtp_polydata(src)
-        normals = data.pop("Normals", None)
-        if normals is not None:
-            normals = normals @ T_lps_from_ct[:3, :3].T
-        res.models[name] = write_vtp_polydata(out_dir / name, to_lps(pts), faces, normals=normals,
-                                              point_scalars={k: v for k, v in data.items() if v.ndim == 1})
-    surf = rep / "aligned_surface.ply"
-    if surf.is_file():
-        s = read_ply(surf)
-        n = None if s.normals is None else s.normals @ T_lps_from_ct[:3, :3].T
-        scalars = dict(s.scalars)
-        if "distance_mm" in scalars:  # the active scalar first
-            scalars = {"distance_mm": scalars.pop("distance_mm"), **scalars}
-        res.models["aligned_surface.vtp"] = write_vtp_polydata(out_dir / "aligned_surface.vtp", to_lps(s.vertices), s.faces,
-                                                               normals=n, point_scalars=scalars)
-    cloud = run_dir / "dense" / "cloud.ply"
-    if cloud.is_file():
-        c = read_ply(cloud)
-        res.models["cloud_unaligned.vtp"] = write_vtp_polydata(out_dir / "cloud_unaligned.vtp", c.vertices, None,
-                                                               normals=c.normals, point_scalars=dict(c.scalars))
-
+    res.models.update(_write_models(run_dir, out_dir, T_lps_from_ct))
     if (run_dir / "sfm" / "cameras.json").is_file():
         res.trajectory_json, traj = write_trajectory(run_dir, T_ct_from_cloud, source=source, ct_space=ct_space)
         T_lps = np.array([T_lps_from_ct @ f["T_ct_from_camera"] for f in traj]).reshape(-1, 4, 4)
@@ -303,16 +324,7 @@ def export_slicer(run_dir: str | Path, out_dir: str | Path, *, ct_space: str = "
         descr = [f"source frame {f['source_index']}" if f["source_index"] is not None else "" for f in traj]
         res.markups = write_json(out_dir / "trajectory.mrk.json",
                                  markups_curve("endoscope path", T_lps[:, :3, 3], T_lps[:, :3, :3], names, descr))
-        buf = io.StringIO()
-        w = csv.writer(buf, lineterminator="\n")
-        w.writerow(["frame", "source_index", "x_lps_mm", "y_lps_mm", "z_lps_mm", "qw", "qx", "qy", "qz"])
-        if len(T_lps):
-            # R_lps_from_camera (diag(-1, -1, 1) is a rotation, so a RAS CT still gives a rotation)
-            q = Rotation.from_matrix(T_lps[:, :3, :3]).as_quat()
-            for f, T, qq in zip(traj, T_lps, q):
-                w.writerow([f["name"], "" if f["source_index"] is None else f["source_index"],
-                            *(f"{v:.6f}" for v in T[:3, 3]), *(f"{v:.9f}" for v in (qq[3], qq[0], qq[1], qq[2]))])
-        res.trajectory_csv = write_text(out_dir / "trajectory.csv", buf.getvalue())
+        res.trajectory_csv = _write_trajectory_csv(out_dir / "trajectory.csv", traj, T_lps)
     res.readme = write_text(out_dir / "README.txt", _readme(res, source, ct_space, ct_hint))
     log.info("Slicer export: %d models, transform %s, %s -> %s", len(res.models), res.transform.name,
              "trajectory" if res.markups else "no trajectory", out_dir)
