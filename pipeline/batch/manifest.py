@@ -98,19 +98,8 @@ def _overrides(value: Any, where: str) -> dict:
     return data
 
 
-def load_manifest(path: str | Path, base_config: Config | None = None,
-                  extra_overrides: list[str] | None = None) -> Cohort:
-    """Parse ``cohort.yaml`` into cases with their resolved configurations.
-
-    Args:
-        path: the manifest.
-        base_config: configuration under the manifest's (the CLI's ``--config``/``--set``).
-        extra_overrides: ``key=value`` applied last to every case (e.g. the batch's stage threads).
-
-    Raises:
-        InputError: the manifest is missing, not YAML, or malformed (names the file and the case).
-    """
-    path = Path(path)
+def _read_manifest(path: Path) -> tuple[dict, dict]:
+    """The manifest's YAML and its ``defaults:`` mapping, with the top-level structure checked."""
     if not path.is_file():
         raise InputError(f"cohort manifest {path} not found; give the path of cohort.yaml")
     try:
@@ -127,6 +116,42 @@ def load_manifest(path: str | Path, base_config: Config | None = None,
         raise InputError(f"cohort manifest {path}: 'defaults' must be a mapping")
     if "name" in defaults:
         raise InputError(f"cohort manifest {path}: 'name' cannot be a default (each case names its own folder)")
+    return data, defaults
+
+
+def _case_config(base_data: dict, defaults: dict, entry: dict, extra_overrides: list[str] | None, where: str) -> Config:
+    """A case's configuration: the base, then the defaults' and the case's ``config:`` mappings,
+    then the defaults', the case's and the batch's ``set:`` overrides."""
+    cfg_data = base_data
+    for layer in (defaults.get("config"), entry.get("config")):
+        if layer is None:
+            continue
+        if not isinstance(layer, dict):
+            raise InputError(f"{where}: 'config' must be a mapping of sections (dense: {{preset: fast}})")
+        cfg_data = merge(cfg_data, layer)
+    cfg_data = merge(cfg_data, _overrides(defaults.get("set"), where))
+    cfg_data = merge(cfg_data, _overrides(entry.get("set"), where))
+    cfg_data = merge(cfg_data, _overrides(extra_overrides, where))
+    try:
+        return from_dict(Config, cfg_data)
+    except ConfigError as exc:
+        raise InputError(f"{where}: {exc}") from None
+
+
+def load_manifest(path: str | Path, base_config: Config | None = None,
+                  extra_overrides: list[str] | None = None) -> Cohort:
+    """Parse ``cohort.yaml`` into cases with their resolved configurations.
+
+    Args:
+        path: the manifest.
+        base_config: configuration under the manifest's (the CLI's ``--config``/``--set``).
+        extra_overrides: ``key=value`` applied last to every case (e.g. the batch's stage threads).
+
+    Raises:
+        InputError: the manifest is missing, not YAML, or malformed (names the file and the case).
+    """
+    path = Path(path)
+    data, defaults = _read_manifest(path)
     base = path.resolve().parent
     base_data = to_dict(base_config if base_config is not None else Config())
     cases: list[Case] = []
@@ -160,20 +185,7 @@ def load_manifest(path: str | Path, base_config: Config | None = None,
         ct_list = [ct] if isinstance(ct, (str, Path)) else ct
         if not isinstance(ct_list, list):
             raise InputError(f"{where}: 'ct' must be a path or a list of paths")
-        cfg_data = base_data
-        for layer in (defaults.get("config"), entry.get("config")):
-            if layer is None:
-                continue
-            if not isinstance(layer, dict):
-                raise InputError(f"{where}: 'config' must be a mapping of sections (dense: {{preset: fast}})")
-            cfg_data = merge(cfg_data, layer)
-        cfg_data = merge(cfg_data, _overrides(defaults.get("set"), where))
-        cfg_data = merge(cfg_data, _overrides(entry.get("set"), where))
-        cfg_data = merge(cfg_data, _overrides(extra_overrides, where))
-        try:
-            cfg = from_dict(Config, cfg_data)
-        except ConfigError as exc:
-            raise InputError(f"{where}: {exc}") from None
+        cfg = _case_config(base_data, defaults, entry, extra_overrides, where)
         cases.append(Case(
             name=name,
             source=paths.get(src_key) if src_key else None,
