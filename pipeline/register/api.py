@@ -368,7 +368,7 @@ def register_points(
     # checks of the honest verdict that a bare cloud allows (no free space without cameras)
     verdict = assess_pose(P if len(P) <= 20000 else P[idx_f], T, target, cfg, threads=threads)
     for msg in verdict.failure_reason.split("; "):
-        if msg.startswith(("unobservable", "inlier RMS", "only ")):
+        if msg.startswith(("unobservable", "inlier RMS", "inlier median", "only ")):
             failures.append(msg)
     success = not failures
     reg = Registration(

@@ -4,7 +4,7 @@
   cloud itself (the spread of each point about the plane of its neighbours, converted to mm
   with the pose's scale), plus an allowance for smooth deformation (tissue motion, MVS bias)
   the cloud cannot see. Inliers are the points within ``assess_inlier_sigmas`` of that; too
-  few inliers, or an inlier RMS above the expected, fail.
+  few inliers, or an inlier RMS or median above what noise of the expected RMS gives, fail.
 * **Free space.** With camera centres: every camera must be enclosed by the CT walls, the
   path between consecutive cameras free, and the inliers visible, i.e. for each a camera
   whose ray reaches it without crossing a wall first.
@@ -128,7 +128,9 @@ def fit_terms(points: np.ndarray, T: np.ndarray, target, cfg, noise_cloud: float
     thr = cfg.assess_inlier_sigmas * expected
     inl = dist <= thr
     rms = float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else np.inf
+    median = float(np.median(dist[inl])) if inl.any() else np.inf
     out = dict(dist=dist, inliers=inl, threshold_mm=thr, expected_rms_mm=expected, noise_mm=noise_mm, rms_mm=rms,
+               median_mm=median,
                inlier_fraction=float(inl.mean()), visible_fraction=1.0, cameras_in_lumen=True, scale=s)
     if space is not None and cameras is not None and len(cameras) and inl.any():
         cams = sv.apply(T, np.asarray(cameras, np.float64).reshape(-1, 3))
@@ -184,6 +186,13 @@ def assess_pose(points: np.ndarray, T: np.ndarray, target, cfg, *, space=None, c
                         f"({cfg.assess_inlier_sigmas:g} x the expected {f['expected_rms_mm']:.2g} mm) of the CT")
     if not (f["rms_mm"] <= cfg.assess_max_rms_ratio * f["expected_rms_mm"]):
         failures.append(f"inlier RMS {f['rms_mm']:.3g} mm > {cfg.assess_max_rms_ratio:g} x the expected {f['expected_rms_mm']:.2g} mm")
+    # the RMS of residuals cut at the inlier threshold stays small even when they spread evenly
+    # up to it (a wrong pose that grazes the walls); their median does not: a Gaussian with
+    # assess_max_rms_ratio x the expected RMS has its median at 0.674 x that
+    max_median = 0.674 * cfg.assess_max_rms_ratio * f["expected_rms_mm"]
+    if not (f["median_mm"] <= max_median):
+        failures.append(f"inlier median distance {f['median_mm']:.3g} mm > {max_median:.2g} mm (residuals spread "
+                        f"evenly up to the inlier threshold, not like noise of {f['expected_rms_mm']:.2g} mm)")
     if not (f["relative_rms"] <= cfg.max_relative_rms) and not (space is not None and cameras is not None):
         # (the bare cloud's sanity check; with cameras the expected residual above is the test)
         failures.append(f"RMS is {f['relative_rms']:.3f} of the cloud radius > {cfg.max_relative_rms}")

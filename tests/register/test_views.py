@@ -159,6 +159,24 @@ def test_verdict_fails_a_pose_two_millimetres_off(airway):
         assert not a.success, "a pose 2 mm off passed"
 
 
+def test_verdict_fails_residuals_spread_up_to_the_threshold(airway):
+    """A pose tilted 3 deg (0.67 mm off) keeps its inlier RMS under 1.5 x the expected, as the
+    RMS of residuals cut at the threshold does; their median gives it away."""
+    V, F, target, space, maker = airway
+    v = _observable_view(maker, 6)
+    cfg = RegisterConfig()
+    T = v.T_ct_from_cloud
+    c = sv.apply(T, v.points).mean(axis=0)
+    D = np.eye(4)
+    D[:3, :3] = sv.rodrigues(np.array([1.0, 0.0, 0.0]) * np.deg2rad(3.0))
+    D[:3, 3] = c - D[:3, :3] @ c
+    assert registration_errors_mm(D @ T, v)[0] > 0.5
+    a = assess_pose(v.points, D @ T, target, cfg, space=space, cameras=v.cameras_cloud)
+    assert a.rms_mm <= cfg.assess_max_rms_ratio * a.expected_rms_mm  # the RMS test alone passes it
+    assert not a.success and "inlier median" in a.failure_reason
+    assert assess_pose(v.points, T, target, cfg, space=space, cameras=v.cameras_cloud).success  # the truth passes
+
+
 def test_unobservable_view_is_flagged():
     from pipeline.spatial.meshes import bent_tube
 
