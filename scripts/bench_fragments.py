@@ -115,6 +115,18 @@ print(json.dumps({{"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_ma
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+def _meta() -> dict:
+    import os
+
+    import pycolmap
+
+    commit = subprocess.run(["git", "rev-parse", "--short=10", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
+    dirty = bool(subprocess.run(["git", "status", "--porcelain", "pipeline"], capture_output=True, text=True,
+                                cwd=ROOT).stdout.strip())
+    return {"commit": commit, "pipeline_dirty": dirty, "pycolmap": pycolmap.__version__, "cpus": os.cpu_count(),
+            "load_average_end": os.getloadavg()}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("runs/bench_fragments"))
@@ -131,7 +143,8 @@ def main() -> int:
         print(json.dumps(r), flush=True)
         rows.append(r)
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=1) + "\n", encoding="utf-8")
+        args.json.write_text(json.dumps({"meta": _meta(), "command": " ".join(sys.argv), "rows": rows}, indent=1) + "\n",
+                             encoding="utf-8")
     return 0
 
 
