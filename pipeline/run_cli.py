@@ -38,8 +38,15 @@ def summarise(result, log) -> None:
     fr, sf, de = s.get("frames") or {}, s.get("sfm") or {}, s.get("dense") or {}
     if sf:
         lines.append(f"frames: {sf.get('registered', '?')}/{sf.get('total', fr.get('selected', '?'))} registered")
+        if len(sf.get("fragments") or []) > 1:
+            lines.append(f"sfm fragments: {len(sf['fragments'])} of " + ", ".join(str(f["registered"]) for f in sf["fragments"])
+                         + f" frames, {sf.get('registered_in_fragments', '?')} frames in all")
     if de:
         lines.append(f"dense points: {de.get('num_points', '?')}")
+        if len(de.get("fragments") or []) > 1:
+            lines.append("dense fragments: " + "; ".join(
+                f"{f['id']}: {f['num_points']} points" if f.get("status") == "ok" else f"{f['id']}: FAILED ({f.get('reason')})"
+                for f in de["fragments"]))
     tk = s.get("tracker") or {}
     if tk:
         trust = "trusted" if tk.get("trusted") else "NOT trusted: " + "; ".join(tk.get("problems", []))
@@ -50,6 +57,11 @@ def summarise(result, log) -> None:
         ok = "ok" if rg.get("success") else "FAILED"
         lines.append(f"registration {ok}: scale {rg.get('scale', float('nan')):.4g}, rms {rg.get('rms_mm', float('nan')):.3f} mm, "
                      f"inliers {100 * rg.get('inlier_fraction', 0):.1f} %")
+        frags = rg.get("fragments") or []
+        if len(frags) > 1:  # each SfM fragment registered on its own (see docs/fragments.md)
+            lines.append(f"fragments registered {sum(bool(f.get('success')) for f in frags)} of {len(frags)}: " + "; ".join(
+                f"{f['id']} ({f.get('frames', '?')} frames) " + ("ok" if f.get("success") else f"FAILED ({f.get('failure_reason')})")
+                for f in frags))
     rp = s.get("report") or {}
     for key in ("median_abs_mm", "p95_abs_mm"):
         if key in rp:
