@@ -13,7 +13,8 @@ Methods on the same views:
 * ``bare``: no camera centres (optional, ``--bare``);
 * ``o3d_fpfh``: Open3D FPFH + RANSAC + point-to-plane ICP, given the true scale;
 * ``o3d_icp``: Open3D similarity point-to-point ICP from the centroid (scale from RMS radii).
-TEASER++ is not run (``cmeel-teaser-plusplus`` was not installed in this environment).
+TEASER++ is not run: ``cmeel-teaser-plusplus`` has no wheel here and its source build downloads
+googletest from GitHub, which this machine cannot reach.
 
 Error = RMS over the view's true surface points of |T_est x - T_true x| (and at the camera
 centres); success = error <= 0.5 mm. A false success is ``success=True`` with error > 0.5 mm.
@@ -147,6 +148,8 @@ def main() -> int:
     p.add_argument("--no-prior", action="store_true")
     p.add_argument("--bare", action="store_true", help="also run without camera centres")
     p.add_argument("--no-peers", action="store_true")
+    p.add_argument("--peer-views", type=int, default=None,
+                   help="run the (slow) peers on the first N views of each target only (default: all)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
 
@@ -202,7 +205,7 @@ def main() -> int:
                                                      space=space, prior=pr))
             if args.bare:
                 run("bare", lambda: register_points(v.points, target.tree, V, F, cfg, target=target))
-            if not args.no_peers:
+            if not args.no_peers and (args.peer_views is None or i < args.peer_views):
                 run("o3d_fpfh", lambda: _o3d_fpfh(v, s_true))
                 run("o3d_icp", lambda: _o3d_icp(v))
             rows.append(row)
@@ -212,10 +215,16 @@ def main() -> int:
             print(f"{name} {i:3d} area {v.area_mm2:6.0f} eig {v.eig_ratio:.4f} obs {int(v.observable)} | auto err {a['err_mm']:7.2f} "
                   f"succ {int(a['success'])} {a['time_s']:5.1f}s" + (f" | prior err {row['prior']['err_mm']:7.2f} succ "
                   f"{int(row['prior']['success'])} {row['prior']['time_s']:4.1f}s" if "prior" in row else "")
-                  + (f" | fpfh {row['o3d_fpfh']['err_mm']:7.2f} icp {row['o3d_icp']['err_mm']:7.2f}" if "o3d_fpfh" in row else ""),
+                  + (f" | fpfh {row['o3d_fpfh']['err_mm']:7.2f} icp {row['o3d_icp']['err_mm']:7.2f}" if "o3d_fpfh" in row else "")
+                  + ("" if a["success"] or not a["failure_reason"] else f" | {a['failure_reason'][:90]}"),
                   flush=True)
-        methods = [m for m in ("auto", "prior", "bare", "o3d_fpfh", "o3d_icp") if rows and m in rows[0]]
+        methods = [m for m in ("auto", "prior", "bare", "o3d_fpfh", "o3d_icp") if any(m in r for r in rows)]
         results[name] = {"prep_s": t_prep, "views": len(rows), **{m: _bins(rows, m) for m in methods}}
+        # where the time goes: median wall seconds per step (search scoring, rays, verify, refine, fine, assess)
+        results[name]["profile_median_s"] = {
+            m: {k: float(np.median([r[m]["timings"].get(k, 0.0) for r in rows if m in r]))
+                for k in sorted({k for r in rows if m in r for k in r[m]["timings"]})}
+            for m in ("auto", "prior", "bare") if m in methods}
         all_rows += rows
     # calibration: success rate (within 0.5 mm) per confidence bin of the flagged successes
     calib = {}
@@ -231,7 +240,8 @@ def main() -> int:
         commit = ""
     out = {"bench": "register_views", "commit": commit, "python": platform.python_version(), "numpy": np.__version__,
            "open3d": o3d.__version__, "threads": args.threads, "views_per_target": args.views, "seed": args.seed,
-           "teaser": "not run: cmeel-teaser-plusplus not installed in this environment",
+           "peer_views": args.peer_views, "load_average": list(__import__("os").getloadavg()),
+           "teaser": "not run: cmeel-teaser-plusplus has no wheel for this platform and its source build downloads googletest from GitHub, which this machine cannot reach",
            "results": results, "confidence_calibration": calib}
     print(json.dumps(out))
     if args.json:
