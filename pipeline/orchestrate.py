@@ -111,11 +111,13 @@ def _register(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
         rcfg = dataclasses.replace(rcfg, init_tolerance_mm=tol["translation_mm"], init_tolerance_deg=tol["rotation_deg"],
                                    init_tolerance_scale=tol["scale_ratio"])
     frags, main_frames = _fragment_inputs(rf)
+    sfm_info = read_json(rf.stage_dir("sfm") / "sfm.json") if frags else {}
+    keyframes = sorted({*sfm_info.get("dropped", {}), *((sfm_info.get("fragments") or [{}])[0].get("frames", []))})
     return register.run(
         rcfg, cloud=rf.stage_dir("dense") / "cloud.ply", ct_mesh=rf.stage_dir("ct") / "ct_mesh.ply", out_dir=out,
         init=prior if use_prior else None,
         cameras=cams if cams.is_file() else None,
-        fragments=frags or None, main_frames=main_frames,
+        fragments=frags or None, main_frames=main_frames, keyframes=keyframes or None,
     )
 
 

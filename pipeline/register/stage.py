@@ -181,6 +181,7 @@ def run(
     units: str = "mm",
     fragments: list[FragmentInput] | None = None,
     main_frames: int = 0,
+    keyframes: list[str] | None = None,
 ) -> RegisterResult:
     """Register ``cloud`` to ``ct_mesh`` (from the ``ct`` stage, mm); write the results.
 
@@ -193,6 +194,8 @@ def run(
     ``fragments``: further SfM fragments, each registered on its own (see
     :func:`register_fragments`); ``cloud`` is then fragment 0 (``main_frames`` keyframes) and
     ``registration.json`` also lists every fragment (``fragments``) and names ``merged_cloud.ply``.
+    ``keyframes`` (every keyframe name in time order) enables the placement check of
+    time-neighbouring fragments (:func:`placement_checks`).
     """
     from pipeline.ct.mesh_io import load_ct_mesh
     from pipeline.register.tree import build_tree
@@ -239,6 +242,9 @@ def run(
         main = _fragment_summary(0, "." , reg, len(P), 0 if C is None else len(C), main_frames)
         frag_list, merged = register_fragments(cfg, fragments, V, F, tree, target, out_dir, main=(main, cloud, reg))
         data["fragments"] = frag_list
+        if keyframes:
+            paths = [(0, cameras, reg)] + [(f.id, f.cameras, None) for f in fragments]
+            data["placement"] = placement_checks(frag_list, paths, keyframes)
         data["merged_cloud"] = str(merged) if merged is not None else None
     reg_path = write_json(out_dir / "registration.json", data)
     write_json(out_dir / "register.json", {k: v for k, v in data.items() if k != "history"})
@@ -327,6 +333,53 @@ def register_fragments(cfg: RegisterConfig, fragments: list[FragmentInput], V, F
     ok = [e["id"] for e in entries if e["success"]]
     log.info("register: %d of %d fragments registered (%s)", len(ok), len(entries), ", ".join(map(str, ok)) or "none")
     return entries, merged
+
+
+def placement_checks(entries: list[dict], cameras: list[tuple[int, Path | None, object]], keyframes: list[str],
+                     factor: float = 3.0, slack_mm: float = 2.0) -> list[dict]:
+    """Do time-neighbouring registered fragments sit where the scope could have gone meanwhile?
+
+    For each pair of registered fragments adjacent in time (``keyframes`` order), the gap between
+    the last camera of the earlier and the first camera of the later one (CT mm) against the
+    distance expected from the keyframes between them at the fragments' median camera step
+    (mm per keyframe). ``consistent`` is false when the gap exceeds ``factor`` x expected +
+    ``slack_mm``: one of the two is then placed wrongly (the check cannot say which); the
+    verdicts are left as they are and the check is reported (and logged).
+
+    ``cameras``: (fragment id, its ``cameras.json``, unused) for every fragment.
+    """
+    from pipeline.report.stage import load_cameras
+
+    order = {n: i for i, n in enumerate(keyframes)}
+    by_id = {e["id"]: e for e in entries}
+    paths = []
+    for fid, cam_path, _ in cameras:
+        e = by_id.get(fid)
+        if e is None or not e.get("success") or cam_path is None or not Path(cam_path).is_file():
+            continue
+        C, names = load_cameras(Path(cam_path))
+        keep = [k for k, n in enumerate(names) if n in order]
+        if len(keep) < 2:
+            continue
+        k_sorted = sorted(keep, key=lambda k: order[names[k]])
+        idx = np.array([order[names[k]] for k in k_sorted])
+        P = sv.apply(np.asarray(e["T_ct_from_cloud"], np.float64), C[k_sorted])
+        steps = np.linalg.norm(np.diff(P, axis=0), axis=1) / np.diff(idx)
+        paths.append((fid, idx, P, float(np.median(steps))))
+    paths.sort(key=lambda p: p[1][0])
+    checks = []
+    for (ia, xa, pa, sa), (ib, xb, pb, sb) in zip(paths, paths[1:]):
+        if xa[-1] >= xb[0]:
+            continue  # interleaved in time: no single gap to judge
+        expected = float((xb[0] - xa[-1]) * np.median([sa, sb]))
+        gap = float(np.linalg.norm(pb[0] - pa[-1]))
+        ok = gap <= factor * expected + slack_mm
+        checks.append({"fragments": [ia, ib], "keyframes_between": int(xb[0] - xa[-1] - 1), "gap_mm": gap,
+                       "expected_gap_mm": expected, "consistent": bool(ok)})
+        if not ok:
+            log.warning("register: fragments %d and %d are %.1f mm apart where %.1f mm were expected: one of them is "
+                        "placed wrongly", ia, ib, gap, expected)
+    return checks
 
 
 def _write_merged(path: Path, parts: list[tuple[int, Path, np.ndarray]]) -> Path:

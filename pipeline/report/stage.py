@@ -301,7 +301,7 @@ def _ct_fragments(cfg, reg: dict, reg_dir: Path | None, run_dirs, V, F, N, tree,
         merged = {"fragments": [r["id"] for r in rows if r.get("cloud_to_ct")], "points": int(len(P)),
                   **{k: dm[k] for k in ("median_mm", "rms_mm", "p95_mm", "inlier_fraction")},
                   "coverage_percent": coverage_metrics(cov, areas, cfg.coverage_threshold_mm)["coverage_percent"]}
-    return {"rows": rows, "figs": figs, "merged": merged}
+    return {"rows": rows, "figs": figs, "merged": merged, "placement": reg.get("placement") or []}
 
 
 def _fragment_section(frag: dict) -> tuple[str, str]:
@@ -318,6 +318,11 @@ def _fragment_section(frag: dict) -> tuple[str, str]:
             "only those that registered are drawn in the 3-D view and merged. ")
     note += (f"Merged ({', '.join(map(str, m['fragments']))}): {m['points']} points, median {m['median_mm']:.3g} mm, "
              f"coverage {m['coverage_percent']:.1f} % of the CT." if m else "No fragment registered.")
+    for c in frag["placement"]:  # see pipeline.register.stage.placement_checks
+        a, b = c["fragments"]
+        note += (f" Fragments {a} and {b}: {c['gap_mm']:.1f} mm apart across {c['keyframes_between']} unregistered "
+                 f"keyframes, {c['expected_gap_mm']:.1f} mm expected at their camera speed: "
+                 + ("consistent." if c["consistent"] else "INCONSISTENT, one of the two is placed wrongly."))
     body = H.table(["fragment", "frames", "points", "scale (mm per SfM unit)", "registration", "registration RMS (mm)",
                     "median |d| to CT (mm)", "p95 |d| (mm)", "why it failed"], rows,
                    colors=[fragment_colour(r["id"]) if r.get("cloud_to_ct") else None for r in frag["rows"]])
@@ -464,6 +469,7 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
         metrics["fragments_registered"] = f"{n_ok} of {len(frag['rows'])}"
         metrics["fragments"] = frag["rows"]
         metrics["merged"] = frag["merged"]
+        metrics["placement"] = frag["placement"]
         metrics["measured"]["fragments"] = (
             "the main numbers are of fragment 0 (the largest SfM model); each further fragment is registered "
             "on its own; 'merged' = the fragments that registered, together: distances of their points to the CT "

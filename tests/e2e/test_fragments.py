@@ -115,6 +115,8 @@ def test_each_fragment_registered_on_its_own_and_judged_against_truth(split_run)
             assert sub["success"] == e["success"] and sub["fragment"] == e["id"]
     # the fragment that ends looking at the carina is observable; the other only slides down a tube
     assert ok, entries
+    # the placement of time-neighbouring fragments is judged only between registered ones
+    assert isinstance(reg["placement"], list) and len(reg["placement"]) == max(0, len(ok) - 1)
     # the merged cloud holds exactly the fragments that registered, in CT mm
     merged = read_ply(Path(reg["merged_cloud"]))
     ids = merged.scalars["fragment"]

@@ -60,3 +60,33 @@ def test_fragments_registered_on_their_own_and_merged(tmp_path, tube_scene):
                                atol=1e-4)
     summary = json.loads((tmp_path / "out" / "register.json").read_text(encoding="utf-8"))
     assert [e["id"] for e in summary["fragments"]] == [0, 1, 2, 3] and summary["merged_cloud"] == str(res.merged_cloud)
+
+
+def test_placement_check_flags_a_fragment_far_from_where_the_scope_went(tmp_path):
+    from pipeline.register.stage import placement_checks
+
+    # a scope path along x at 0.8 mm per keyframe; keyframes 0-9 and 16-25 registered in two fragments
+    names = [f"{i:05d}" for i in range(26)]
+    true = np.stack([0.8 * np.arange(26), 0.3 * np.sin(np.arange(26)), np.zeros(26)], axis=1)
+    entries, cams = [], []
+    for fid, ks, scale in ((0, range(10), 0.5), (1, range(16, 26), 2.0)):
+        T = np.eye(4)
+        T[:3, :3] *= scale
+        T[:3, 3] = [1.0, -2.0, 3.0]
+        C = sv.apply(sv.invert_similarity(T), true[list(ks)])  # each fragment in its own frame and scale
+        path = tmp_path / f"cams{fid}.json"
+        path.write_text(json.dumps({"images": [{"name": names[k], "center": c.tolist()} for k, c in zip(ks, C)]}))
+        entries.append({"id": fid, "success": True, "T_ct_from_cloud": T.tolist()})
+        cams.append((fid, path, None))
+    (check,) = placement_checks(entries, cams, names)
+    assert check["fragments"] == [0, 1] and check["keyframes_between"] == 6 and check["consistent"]
+    step = np.median([np.median(np.linalg.norm(np.diff(true[a:b], axis=0), axis=1)) for a, b in ((0, 10), (16, 26))])
+    assert abs(check["expected_gap_mm"] - 7 * step) < 1e-6 and abs(check["gap_mm"] - np.linalg.norm(true[16] - true[9])) < 1e-6
+    # fragment 1 placed 25 mm along the tube from where it was: flagged; a failed fragment is not judged
+    T = np.asarray(entries[1]["T_ct_from_cloud"])
+    T[:3, 3] += [25.0, 0, 0]
+    entries[1]["T_ct_from_cloud"] = T.tolist()
+    (check,) = placement_checks(entries, cams, names)
+    assert not check["consistent"] and check["gap_mm"] > 25
+    entries[1]["success"] = False
+    assert placement_checks(entries, cams, names) == []

@@ -32,6 +32,8 @@ def test_fragments_listed_measured_and_coloured(tmp_path):
         {"id": 2, "path": "fragments/2", "frames": 6, "points": 900, "cameras": 6, "status": "failed",
          "success": False, "scale": 3.1, "rms_mm": 0.2, "failure_reason": reason, "T_ct_from_cloud": np.eye(4).tolist()},
     ]
+    reg["placement"] = [{"fragments": [0, 1], "keyframes_between": 4, "gap_mm": 31.0, "expected_gap_mm": 4.0,
+                         "consistent": False}]
     (reg_dir / "registration.json").write_text(json.dumps(reg))
     cfg = ReportConfig(png_views=1, png_size_px=200)
     res = run(cfg, out_dir=tmp_path / "out", cloud=main.cloud, ct_mesh=main.ct, registration=reg_dir / "registration.json",
@@ -52,6 +54,7 @@ def test_fragments_listed_measured_and_coloured(tmp_path):
     assert "SfM fragments" in page and "fragments registered: 2 of 3" in page
     assert '"name":"fragment 0: 12 frames, scale 20"' in page and '"name":"fragment 1: 9 frames, scale 5"' in page
     assert fragment_colour(0) in page and fragment_colour(1) in page
+    assert m["placement"] == reg["placement"] and "31.0 mm apart" in page and "INCONSISTENT" in page
     assert '"name":"fragment 2:' not in page and reason.replace("'", "&#x27;")[:30] in page
 
 
