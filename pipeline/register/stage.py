@@ -239,7 +239,7 @@ def run(
     frag_list: list[dict] = []
     merged = None
     if fragments:
-        main = _fragment_summary(0, "." , reg, len(P), 0 if C is None else len(C), main_frames)
+        main = _fragment_summary(0, ".", reg, len(P), 0 if C is None else len(C), main_frames)
         frag_list, merged = register_fragments(cfg, fragments, V, F, tree, target, out_dir, main=(main, cloud, reg))
         data["fragments"] = frag_list
         if keyframes:
