@@ -47,6 +47,8 @@ class FragmentStats:
     """frame -> share of its field of view with accepted depth (from ``dense.json``)."""
     dense_points: int | None = None
     """Points of the fragment's dense cloud (``dense.json``), None without one."""
+    dense_failure: str | None = None
+    """Why the dense stage made no cloud for this fragment (its ``dense.json["fragments"]`` entry)."""
 
     def summary(self) -> dict:
         acc = list(self.accepted.values())
@@ -60,6 +62,7 @@ class FragmentStats:
             "median_track_length": float(np.median(self.track_lengths)) if len(self.track_lengths) else None,
             "dense": str(self.dense_dir) if self.dense_dir else None,
             "dense_points": self.dense_points,
+            **({"dense_failure": self.dense_failure} if self.dense_failure else {}),
             "accepted_depth_fraction_median": float(np.median(acc)) if acc else None,
             "accepted_depth_fraction_min": float(np.min(acc)) if acc else None,
         }
@@ -116,6 +119,9 @@ def fragments(dirs: RunDirs) -> list[FragmentStats]:
         names, c, e, tl = _model_stats(dirs.sfm / "model")
         return [FragmentStats(0, dirs.sfm / "model", dirs.dense, names, c, e, tl, *_accepted(dirs.dense))]
     main = max(range(len(listed)), key=lambda k: (listed[k].get("registered", 0), -k))
+    dense_info = read_json(dirs.dense / "dense.json") if dirs.dense and (dirs.dense / "dense.json").is_file() else {}
+    failed = {int(f["id"]): f.get("reason", "failed") for f in dense_info.get("fragments") or []
+              if f.get("status") == "failed"}
     for k, f in enumerate(listed):
         fid = int(f.get("id", k))
         model = dirs.sfm / f["path"] / "model"
@@ -123,7 +129,7 @@ def fragments(dirs: RunDirs) -> list[FragmentStats]:
         if dense is not None and not (dense / "dense.json").is_file():
             dense = None
         names, c, e, tl = _model_stats(model)
-        out.append(FragmentStats(fid, model, dense, names, c, e, tl, *_accepted(dense)))
+        out.append(FragmentStats(fid, model, dense, names, c, e, tl, *_accepted(dense), failed.get(fid)))
     return out
 
 
@@ -213,7 +219,8 @@ def fragment_plots(path: Path, frag: FragmentStats) -> Path:
         ax[3].set_ylim(0, 100)
         ax[3].set_title(f"accepted depth, median {100 * np.median(list(frag.accepted.values())):.0f} % of the view")
     else:
-        ax[3].set_title("no dense depth for this fragment")
+        ax[3].set_title("dense reconstruction failed (see metrics)" if frag.dense_failure
+                        else "no dense depth for this fragment")
     ax[3].set_xlabel("frame (in name order)")
     ax[3].set_ylabel("% of field of view")
     fig.tight_layout()

@@ -93,3 +93,9 @@ def test_a_fragment_without_dense_depth_is_listed_with_its_reason(split_sfm, tmp
     assert listed[0]["status"] == "ok" and res.num_points == listed[0]["num_points"] > 2000
     assert listed[1]["status"] == "failed" and "every depth map is empty" in listed[1]["reason"]
     assert listed[1]["frames"] == frags[1]["registered"]
+    # the no-CT report says so for that fragment
+    from pipeline.report.reconstruction import RunDirs, fragments
+
+    fr = fragments(RunDirs(None, bad, tmp_path / "dense"))
+    assert fr[0].dense_failure is None and fr[0].summary()["dense_points"] == listed[0]["num_points"]
+    assert fr[1].dense_dir is None and "every depth map is empty" in fr[1].summary()["dense_failure"]
