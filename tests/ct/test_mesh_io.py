@@ -68,3 +68,32 @@ def test_bad_inputs(tmp_path):
     (tmp_path / "empty.obj").write_text("# nothing\n")
     with pytest.raises(InputError):
         load_ct_mesh(tmp_path / "empty.obj")
+
+
+@pytest.mark.parametrize("with_normals", [True, False], ids=["normals", "no-normals"])
+def test_ct_mesh_ply_is_the_layout_open3d_wrote(tmp_path, with_normals):
+    """ct_mesh.ply (ct stage, phantom) kept Open3D's bytes when the one PLY writer replaced it:
+    a changed layout would change the input hash of every run made from such a file. Open3D
+    (an independent writer) and trimesh read it back unchanged."""
+    import trimesh
+
+    from pipeline._o3d import o3d
+    from pipeline.ct.mesh_io import save_mesh_ply
+    from pipeline.mesh_utils import vertex_normals
+
+    V, F = open_cylinder(sections=24, rings=6)
+    V = V + np.random.default_rng(0).normal(size=V.shape) * 0.01  # full float64 mantissas
+    N = vertex_normals(V, F) if with_normals else None
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F.astype(np.int32)))
+    if with_normals:
+        m.vertex_normals = o3d.utility.Vector3dVector(N)
+    assert o3d.io.write_triangle_mesh(str(tmp_path / "o3d.ply"), m, write_ascii=False, write_vertex_normals=with_normals)
+    save_mesh_ply(tmp_path / "ours.ply", V, F, N)
+    assert (tmp_path / "ours.ply").read_bytes() == (tmp_path / "o3d.ply").read_bytes()
+    back = o3d.io.read_triangle_mesh(str(tmp_path / "ours.ply"))
+    np.testing.assert_array_equal(np.asarray(back.vertices), V)
+    np.testing.assert_array_equal(np.asarray(back.triangles), F)
+    if with_normals:
+        np.testing.assert_array_equal(np.asarray(back.vertex_normals), N)
+    t = trimesh.load(tmp_path / "ours.ply", process=False)
+    np.testing.assert_array_equal(np.asarray(t.vertices), V)
