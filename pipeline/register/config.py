@@ -114,6 +114,13 @@ class RegisterConfig:
     prior_rotations: int = 500
     """Rotations sampled within the prior's rotation tolerance."""
 
+    prior_verify: int = 100
+    """With a prior: hypotheses verified by the batched ICP and the free-space test (the
+    prior's neighbourhood needs fewer than the global search's ``search_verify``)."""
+
+    prior_starts: int = 6
+    """With a prior: distinct starts refined by ICP (``search_starts`` without one)."""
+
     init_tolerance_mm: float = 15.0
     """Prior (``--init`` / ``--landmarks``): largest position error of the prior (CT mm)."""
 

@@ -171,7 +171,8 @@ def camera_search(points: np.ndarray, cameras: np.ndarray, target, space: FreeSp
         debug: when a dict, receives the batched-ICP poses and scores (diagnostics, tests).
 
     Returns:
-        :class:`SearchResult` with up to ``cfg.search_starts`` distinct hypotheses.
+        :class:`SearchResult` with up to ``cfg.search_starts`` (``cfg.prior_starts`` with a prior)
+        distinct hypotheses.
     """
     rng = np.random.default_rng(seed)
     timings: dict[str, float] = {}
@@ -262,7 +263,8 @@ def camera_search(points: np.ndarray, cameras: np.ndarray, target, space: FreeSp
         mq, sq = exact(Xq, Rq)
         better = sq > score2
         Xh[better], Rh[better], med[better], score2[better] = Xq[better], Rq[better], mq[better], sq[better]
-    order = np.argsort(-score2)[: cfg.search_verify]
+    n_verify, n_starts = (cfg.search_verify, cfg.search_starts) if prior is None else (cfg.prior_verify, cfg.prior_starts)
+    order = np.argsort(-score2)[:n_verify]
     order = order[np.isfinite(score2[order])]
     Ts = _similarity(Xh[order], np.exp(med[order]), Rh[order], c0)
     timings["rays"] = time.perf_counter() - t0
@@ -297,7 +299,7 @@ def camera_search(points: np.ndarray, cameras: np.ndarray, target, space: FreeSp
             break
         if all(ini.distinct(Ts[i], h.T_ct_from_cloud, ref, cfg.search_distinct_fraction * size_mm[i]) for h in hyps):
             hyps.append(Hypothesis(Ts[i], float(score3[i])))
-        if len(hyps) >= cfg.search_starts:
+        if len(hyps) >= n_starts:
             break
     return SearchResult(hyps, evaluated, timings)
 
