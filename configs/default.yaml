@@ -451,6 +451,15 @@ dense:
   # takes the matching noise of low-texture tissue out of the depths (an isolated depth whose
   # window is mostly empty becomes empty); the check's tolerances stay as they are.
   depth_median_px: 5
+  # Passes after the sweep in which each view also tries, per pixel, the depths its
+  # consistency neighbours found there (their maps projected into it) and keeps the one of best
+  # NCC + ``geometric_weight`` x agreeing neighbours (0 = off); ``min_ncc``, ``min_texture`` and
+  # the consistency check apply as before (see :mod:`pipeline.dense.geometric`).
+  geometric_passes: 2
+  # NCC bonus per neighbour that agrees with a hypothesis (within ``max_rel_depth_diff``).
+  geometric_weight: 0.1
+  # Agreeing neighbours counted at most in the bonus.
+  geometric_max_support: 2
   # Drop depths whose aggregated NCC is below this (0..1).
   min_ncc: 0.5
   # Drop pixels whose grey standard deviation in the NCC window is below this (0..255).
@@ -461,6 +470,10 @@ dense:
   max_reproj_error_px: 1.0
   # Geometric consistency: largest relative depth difference.
   max_rel_depth_diff: 0.025
+  # Geometric consistency: drop a pixel's point when the widest angle between its ray and the
+  # rays of the views that confirm it is below this (degrees; 0 = off): a point triangulated by
+  # too short a baseline has a depth error the relative tolerance above does not bound.
+  min_fused_angle_deg: 2.5
   # Voxel of the fused cloud in SfM units (0 = automatic: one working pixel at the median
   # depth).
   voxel_size: 0.0

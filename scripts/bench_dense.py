@@ -272,15 +272,20 @@ def main(argv=None) -> int:
                     help="instead: accepted depth and points on real frames (../shared/data/sinus-seq35)")
     ap.add_argument("--memory", type=int, default=0, metavar="N", help="instead: peak memory on an N-frame phantom")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="dense config override (repeatable)")
+    ap.add_argument("--reuse", action="store_true",
+                    help="keep WORK/frames and WORK/sfm when present (compare dense settings on the same SfM)")
+    ap.add_argument("--tag", default="", help="suffix of the dense output folder (WORK/dense_<preset><tag>)")
     args = ap.parse_args(argv)
     if args.sinus is not None or args.memory:
         line = bench_sinus(args.sinus, args.work, args.set) if args.sinus is not None else bench_memory(args.work, args.memory, args.set)
         print(json.dumps({**line, **versions()}), flush=True)
         return 0
 
-    from pipeline.dense import DenseConfig
+    import dataclasses
+
     from pipeline.dense import run as dense
     from pipeline.dense.evaluate import phantom_accuracy
+    from pipeline.io_utils import read_json
     from pipeline.frames import FramesConfig
     from pipeline.frames import run as frames
     from pipeline.sfm import SfmConfig
@@ -299,24 +304,30 @@ def main(argv=None) -> int:
             cfg.endoscope.frames = args.frames
             phantom(cfg, out_dir=ph)
     source = ph / "video.mp4" if (ph / "video.mp4").is_file() else ph / "frames"
-    t0 = time.perf_counter()
-    frames(FramesConfig(), source=source, intrinsics=ph / "intrinsics.yaml", out_dir=work / "frames", mask=ph / "mask.png")
-    t_frames = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    sfm(SfmConfig(), frames_dir=work / "frames", out_dir=work / "sfm")
-    t_sfm = time.perf_counter() - t0
+    t_frames = t_sfm = 0.0
+    if not (args.reuse and (work / "sfm" / "sfm.json").is_file()):
+        t0 = time.perf_counter()
+        frames(FramesConfig(), source=source, intrinsics=ph / "intrinsics.yaml", out_dir=work / "frames", mask=ph / "mask.png")
+        t_frames = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        sfm(SfmConfig(), frames_dir=work / "frames", out_dir=work / "sfm")
+        t_sfm = time.perf_counter() - t0
     info = versions()
     for preset in args.preset:
         times, res = [], None
+        out = work / f"dense_{preset}{args.tag}"
+        cfg = dataclasses.replace(_dense_config(args.set), preset=preset)
         for _ in range(max(1, args.repeat)):
             t0 = time.perf_counter()
-            res = dense(DenseConfig(preset=preset), frames_dir=work / "frames", sfm_dir=work / "sfm",
-                        out_dir=work / f"dense_{preset}")
+            res = dense(cfg, frames_dir=work / "frames", sfm_dir=work / "sfm", out_dir=out)
             times.append(time.perf_counter() - t0)
-        acc = phantom_accuracy(ph, work / "sfm", work / f"dense_{preset}")
+        acc = phantom_accuracy(ph, work / "sfm", out)
+        d = read_json(out / "dense.json")
         line = {
             "bench": "dense",
             "preset": preset,
+            "overrides": args.set,
+            **{k: d[k] for k in d if k.startswith("accepted_fraction")},
             "phantom": str(ph),
             "dense_time_s": statistics.median(times),
             "dense_times_s": times,
@@ -330,7 +341,7 @@ def main(argv=None) -> int:
         }
         print(json.dumps(line), flush=True)
         if args.peers and preset == args.preset[0]:
-            for peer in bench_peers() + bench_poisson(ph, work / "sfm", work / f"dense_{preset}"):
+            for peer in bench_peers() + bench_poisson(ph, work / "sfm", out):
                 print(json.dumps({**peer, **info}), flush=True)
     return 0
 

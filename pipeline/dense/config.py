@@ -63,6 +63,18 @@ class DenseConfig:
     takes the matching noise of low-texture tissue out of the depths (an isolated depth whose
     window is mostly empty becomes empty); the check's tolerances stay as they are."""
 
+    geometric_passes: int = 2
+    """Passes after the sweep in which each view also tries, per pixel, the depths its
+    consistency neighbours found there (their maps projected into it) and keeps the one of best
+    NCC + ``geometric_weight`` x agreeing neighbours (0 = off); ``min_ncc``, ``min_texture`` and
+    the consistency check apply as before (see :mod:`pipeline.dense.geometric`)."""
+
+    geometric_weight: float = 0.1
+    """NCC bonus per neighbour that agrees with a hypothesis (within ``max_rel_depth_diff``)."""
+
+    geometric_max_support: int = 2
+    """Agreeing neighbours counted at most in the bonus."""
+
     min_ncc: float = 0.5
     """Drop depths whose aggregated NCC is below this (0..1)."""
 
@@ -77,6 +89,11 @@ class DenseConfig:
 
     max_rel_depth_diff: float = 0.025
     """Geometric consistency: largest relative depth difference."""
+
+    min_fused_angle_deg: float = 2.5
+    """Geometric consistency: drop a pixel's point when the widest angle between its ray and the
+    rays of the views that confirm it is below this (degrees; 0 = off): a point triangulated by
+    too short a baseline has a depth error the relative tolerance above does not bound."""
 
     voxel_size: float = 0.0
     """Voxel of the fused cloud in SfM units (0 = automatic: one working pixel at the median

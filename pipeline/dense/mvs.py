@@ -316,13 +316,17 @@ def fuse(
     device,
     sink=None,
     accepted_out=None,
+    min_angle_deg: float = 0.0,
 ) -> FusedPoints:
     """Points of each depth map that at least ``min_consistent`` neighbouring maps confirm.
 
     A pixel of view r with depth d is confirmed by view n when its point projects into n, the
     depth of n there back-projects to a point that projects back into r within ``max_reproj_px``
     of the pixel and with a depth within ``max_rel_depth`` x d. The fused point is the mean of
-    the confirming back-projections and the pixel's own point.
+    the confirming back-projections and the pixel's own point. With ``min_angle_deg`` > 0 a point
+    is also dropped when the widest angle between its own ray and a confirming view's ray is
+    smaller: such a point is triangulated by too short a baseline for its depth to be trusted
+    (its depth error grows as 1 / angle, and the depth tolerance, relative, lets it through).
 
     ``depths`` is any sequence of (H, W) tensors (a :class:`~pipeline.dense.stream.DepthStore`
     reads them from disk); with ``sink`` (a :class:`~pipeline.dense.stream.VoxelAccumulator`)
@@ -374,6 +378,8 @@ def fuse(
             cosang = (ray_r * ray_n).sum(0) / ray_n.norm(dim=0).clamp_min(1e-12)
             min_cos = torch.where(good, torch.minimum(min_cos, cosang), min_cos)
         keep = cnt >= 1 + min_consistent
+        if min_angle_deg > 0:
+            keep &= min_cos <= float(np.cos(np.radians(min_angle_deg)))
         accepted[r] = int(keep.sum())
         if accepted_out is not None:
             acc_map = torch.zeros(h * w, device=device)

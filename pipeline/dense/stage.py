@@ -142,6 +142,17 @@ def torch_depth_and_fuse(cfg: DenseConfig, model_dir: Path, timings: dict, *, ou
         stats = {"views": per_view, "num_depth_pixels": valid_px,
                  "median_depth": float(np.median(np.concatenate(depth_sample))),
                  "fx_work": float(model.views[0].K[0, 0])}
+        if cfg.geometric_passes > 0:
+            t0 = time.perf_counter()
+            from pipeline.dense.geometric import geometric_passes
+
+            valid = geometric_passes(sweep, depths, sources, neighbours, passes=cfg.geometric_passes, min_ncc=cfg.min_ncc,
+                                     min_texture=cfg.min_texture, rel_tol=cfg.max_rel_depth_diff,
+                                     weight=cfg.geometric_weight, max_support=cfg.geometric_max_support,
+                                     median_px=cfg.depth_median_px, progress=progress)
+            for v, k in zip(per_view, valid, strict=True):
+                v["valid_photometric"], v["valid"] = v["valid"], k
+            timings["geometric_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         fused = fuse(
             model,
@@ -151,6 +162,7 @@ def torch_depth_and_fuse(cfg: DenseConfig, model_dir: Path, timings: dict, *, ou
             cfg.max_reproj_error_px,
             cfg.max_rel_depth_diff,
             device,
+            min_angle_deg=cfg.min_fused_angle_deg,
             sink=(sink := VoxelAccumulator(cloud_voxel(cfg, stats))),
             accepted_out=depths.put_accepted,
         )

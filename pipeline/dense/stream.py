@@ -50,6 +50,10 @@ class DepthStore:
         write_colmap_array(self.path(i), depth.detach().cpu().numpy().astype(np.float32))
         self._cache.pop(i, None)
 
+    def clear(self) -> None:
+        """Forget the maps held in memory (after the files were replaced)."""
+        self._cache.clear()
+
     def __getitem__(self, i: int) -> torch.Tensor:
         if i in self._cache:
             self._cache.move_to_end(i)
