@@ -197,6 +197,8 @@ def main() -> int:
                 e, ec = registration_errors_mm(T, v)
                 row[key] = {"err_mm": e, "cam_err_mm": ec, "success": bool(succ), "confidence": conf, "time_s": dt,
                             "failure_reason": why, "timings": {k: round(x, 3) for k, x in tim.items()}}
+                if not isinstance(out, np.ndarray):  # the verdict's terms, for its calibration
+                    row[key].update(predicted_error_mm=out.predicted_error_mm, eig_ratio_found=out.eig_ratio, margin=out.margin)
 
             run("auto", lambda: register_points(v.points, target.tree, V, F, cfg, target=target, cameras=v.cameras_cloud, space=space))
             if not args.no_prior:

@@ -19,7 +19,7 @@ from pipeline.register import solvers as sv
 from pipeline.register.config import RegisterConfig
 from pipeline.register.assess import assess_pose, cloud_noise, fit_terms
 from pipeline.register.freespace import FreeSpace
-from pipeline.register.icp import IcpOptions, run_icp
+from pipeline.register.icp import IcpOptions, fine_options, run_icp
 from pipeline.register.search import Prior, bare_search, camera_search
 
 log = get_logger(__name__)
@@ -116,25 +116,6 @@ def _subsample(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
     if k <= 0 or k >= n:
         return np.arange(n)
     return np.sort(rng.choice(n, size=k, replace=False))
-
-
-def _fine_options(cfg: RegisterConfig, T_start: np.ndarray, threads: int | None) -> IcpOptions:
-    """The fine stage's robust point-to-plane ICP, its scale kept within 2x of ``T_start``'s
-    (the fine stage polishes: a scale that runs away is a collapse into a wrong basin)."""
-    s0 = float(np.cbrt(np.linalg.det(T_start[:3, :3])))
-    return IcpOptions(
-        iterations=cfg.max_iterations,
-        metric=cfg.method,
-        weighting="sigma",
-        inlier_sigma=cfg.inlier_sigma,
-        max_distance_mm=cfg.max_distance_mm,
-        with_scale=cfg.estimate_scale,
-        rotation_tol_deg=cfg.rotation_tol_deg,
-        translation_tol=cfg.translation_tol,
-        threads=threads,
-        stage="fine",
-        scale_bounds=(s0 / 2, s0 * 2),
-    )
 
 
 def _fine_then_full(P: np.ndarray, target: mt.Target, T_start: np.ndarray, fine_opts: IcpOptions,
@@ -307,8 +288,8 @@ def register_points(
             # with the fine stage's robust objective; if they meet, the runner-up is no
             # alternative and the next distinct candidate (if any) gives the margin.
             if polished_best is None:
-                polished_best = run_icp(P_ref, target, best.T, _fine_options(cfg, best.T, threads))
-            polished = run_icp(P_ref, target, out.T, _fine_options(cfg, out.T, threads))
+                polished_best = run_icp(P_ref, target, best.T, fine_options(cfg, best.T, threads))
+            polished = run_icp(P_ref, target, out.T, fine_options(cfg, out.T, threads))
             # polished fits in one basin can still stall apart along a flat valley: only one
             # that lands a quarter of the cloud's radius away is an alternative
             if not ini.distinct(polished.T, polished_best.T, P_ref, 5.0 * tol):
@@ -337,7 +318,7 @@ def register_points(
     # fine stage: robust threshold, warm-started closest points, then full resolution
     t0 = time.perf_counter()
     c0 = time.process_time()
-    fine_opts = _fine_options(cfg, T_start, threads)
+    fine_opts = fine_options(cfg, T_start, threads)
     fine, fine_history, iterations, converged, reason, idx_f = _fine_then_full(
         P, target, T_start, fine_opts, cfg, rng, hints_all=hints_all)
     history += fine_history
@@ -368,7 +349,7 @@ def register_points(
     # checks of the honest verdict that a bare cloud allows (no free space without cameras)
     verdict = assess_pose(P if len(P) <= 20000 else P[idx_f], T, target, cfg, threads=threads)
     for msg in verdict.failure_reason.split("; "):
-        if msg.startswith(("unobservable", "inlier RMS", "inlier median", "only ")):
+        if msg.startswith(("unobservable", "inlier RMS", "inlier median", "not at a minimum", "only ")):
             failures.append(msg)
     success = not failures
     reg = Registration(
@@ -411,7 +392,7 @@ def refine_pose(P: np.ndarray, target: mt.Target, T_start: np.ndarray, cfg: Regi
     Returns ``(T, converged, reason, iterations, history, timings)``.
     """
     t0, c0 = time.perf_counter(), time.process_time()
-    fine_opts = _fine_options(cfg, T_start, threads)
+    fine_opts = fine_options(cfg, T_start, threads)
     fine, history, iterations, converged, reason, _ = _fine_then_full(P, target, T_start, fine_opts, cfg, rng)
     return fine.T, converged, reason, iterations, history, {"fine": time.perf_counter() - t0, "fine_cpu": time.process_time() - c0}
 
@@ -463,7 +444,7 @@ def _register_with_cameras(P, C, target, vertices, faces, cfg: RegisterConfig, *
             continue
         if polished < cfg.assess_polish_alternatives:
             polished += 1
-            alternatives.append(run_icp(P_ref, target, out.T, _fine_options(cfg, out.T, threads)).T)
+            alternatives.append(run_icp(P_ref, target, out.T, fine_options(cfg, out.T, threads)).T)
         else:  # unpolished: its fit can only improve, so it only makes the margin more cautious
             alternatives.append(out.T)
     v = assess_pose(P_ref, T, target, cfg, space=space, cameras=C, alternatives=alternatives,

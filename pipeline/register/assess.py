@@ -11,6 +11,8 @@
 * **A margin against the best distinct alternative** of the search (a pose more than
   ``assess_distinct_mm`` away, RMS over the cloud): its fit score (inlier fraction x visible
   fraction) must be at least ``min_margin`` lower. Nothing later resets this.
+* **A minimum of the fit.** A refinement from the pose must leave it where it is (within
+  ``assess_stationary_mm``): residuals can look right on a pose a degree or two off.
 * **Observability.** The smallest/largest eigenvalue of the normalised 7x7 point-to-plane
   information matrix of the inliers on their CT faces; below ``min_eig_ratio`` the view
   cannot fix the pose (e.g. it slides along a straight lumen) and the result is flagged.
@@ -203,8 +205,18 @@ def assess_pose(points: np.ndarray, T: np.ndarray, target, cfg, *, space=None, c
     if f["visible_fraction"] < cfg.assess_min_visible_fraction:
         failures.append(f"free space: only {f['visible_fraction']:.0%} of the inliers are visible from a camera "
                         "(a CT wall lies between them)")
-    margin = 1.0
     ref = P[:: max(1, len(P) // 256)]
+    if cfg.assess_stationary_mm > 0 and f["inliers"].sum() >= 7:
+        from pipeline.register.icp import fine_options, run_icp
+
+        idx = np.linspace(0, len(P) - 1, min(len(P), cfg.refine_points)).astype(np.int64)
+        T_min = run_icp(P[idx], target, T, fine_options(cfg, T, threads)).T
+        d = sv.apply(T_min, ref) - sv.apply(T, ref)
+        moved = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+        if moved > cfg.assess_stationary_mm:
+            failures.append(f"not at a minimum of the fit: a refinement moves it by {moved:.2g} mm "
+                            f"(> {cfg.assess_stationary_mm:g})")
+    margin = 1.0
     for Ta in alternatives:
         d = sv.apply(Ta, ref) - sv.apply(T, ref)
         if np.sqrt(np.mean(np.sum(d * d, axis=1))) <= cfg.assess_distinct_mm:

@@ -206,6 +206,13 @@ class RegisterConfig:
     """Correlation length (mm) assumed for that smooth deformation (how many independent
     patches of it a view averages)."""
 
-    assess_max_predicted_error_mm: float = 0.8
+    assess_stationary_mm: float = 0.25
+    """A refinement from the result (the fine ICP on up to ``refine_points`` of its points) must
+    not move it farther than this (RMS over the points, CT mm): a pose that is not at a minimum
+    of the fit is no result, however well its residuals look (0 = off)."""
+
+    assess_max_predicted_error_mm: float = 0.5
     """A result whose predicted error (deformation allowance along the weakest direction of the
-    fit) exceeds this fails as weakly observable."""
+    fit) exceeds this fails as weakly observable: the accuracy a success claims (mm). The
+    prediction is not an upper bound: on 46 real-airway views one was 0.72 mm off at 0.77
+    predicted (benchmarks/register.md)."""

@@ -7,12 +7,15 @@ from :mod:`pipeline.register.solvers`, the closest points from the tree (``pipel
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from pipeline.register import matching as mt
 from pipeline.register import solvers as sv
+
+if TYPE_CHECKING:
+    from pipeline.register.config import RegisterConfig
 
 
 @dataclass
@@ -177,4 +180,23 @@ def run_icp(
         inlier_fraction=float(keep.mean()),
         trimmed_rms_mm=mt.trimmed_rms(m.distances, opts.trim_fraction),
         history=history,
+    )
+
+
+def fine_options(cfg: "RegisterConfig", T_start: np.ndarray, threads: int | None) -> IcpOptions:
+    """The fine stage's robust point-to-plane ICP, its scale kept within 2x of ``T_start``'s
+    (the fine stage polishes: a scale that runs away is a collapse into a wrong basin)."""
+    s0 = float(np.cbrt(np.linalg.det(T_start[:3, :3])))
+    return IcpOptions(
+        iterations=cfg.max_iterations,
+        metric=cfg.method,
+        weighting="sigma",
+        inlier_sigma=cfg.inlier_sigma,
+        max_distance_mm=cfg.max_distance_mm,
+        with_scale=cfg.estimate_scale,
+        rotation_tol_deg=cfg.rotation_tol_deg,
+        translation_tol=cfg.translation_tol,
+        threads=threads,
+        stage="fine",
+        scale_bounds=(s0 / 2, s0 * 2),
     )

@@ -50,11 +50,11 @@ def real_airway():
     return V, F, Target.from_mesh(V, F), FreeSpace(V, F), ViewMaker(V, F)
 
 
-def _observable_view(maker, seed):
+def _observable_view(maker, seed, min_eig: float = 0.01):
     rng = np.random.default_rng(seed)
     for _ in range(20):
         v = maker.make(rng)
-        if v.observable and v.eig_ratio > 0.01:
+        if v.observable and v.eig_ratio > min_eig:
             return v
     raise AssertionError("no observable view")
 
@@ -97,7 +97,9 @@ def test_search_finds_the_planted_pose(real_airway):
 
 def test_registration_with_cameras_succeeds_within_half_a_millimetre(real_airway):
     V, F, target, space, maker = real_airway
-    v = _observable_view(maker, 2)
+    # well observable (a view near the 0.005 limit may rightly be flagged: the deformation
+    # allowance can move it by more than the 0.5 mm a success claims)
+    v = _observable_view(maker, 2, min_eig=0.03)
     reg = register_points(v.points, target.tree, V, F, _fast_cfg(), target=target, cameras=v.cameras_cloud, space=space)
     err, err_cam = registration_errors_mm(reg.T_ct_from_cloud, v)
     assert reg.success, reg.failure_reason
@@ -107,7 +109,7 @@ def test_registration_with_cameras_succeeds_within_half_a_millimetre(real_airway
 
 def test_prior_restricted_search(real_airway):
     V, F, target, space, maker = real_airway
-    v = _observable_view(maker, 4)
+    v = _observable_view(maker, 4, min_eig=0.03)  # well observable, as above
     rng = np.random.default_rng(0)
     T = v.T_ct_from_cloud
     ax = rng.normal(size=3)
@@ -126,7 +128,7 @@ def test_prior_restricted_search(real_airway):
 
 def test_free_space_rejects_a_mirrored_pose(airway):
     V, F, target, space, maker = airway
-    v = _observable_view(maker, 5)
+    v = _observable_view(maker, 5, min_eig=0.03)  # well observable: the truth must pass
     cfg = RegisterConfig()
     T = v.T_ct_from_cloud
     ok = assess_pose(v.points, T, target, cfg, space=space, cameras=v.cameras_cloud)
@@ -159,22 +161,42 @@ def test_verdict_fails_a_pose_two_millimetres_off(airway):
         assert not a.success, "a pose 2 mm off passed"
 
 
-def test_verdict_fails_residuals_spread_up_to_the_threshold(airway):
-    """A pose tilted 3 deg (0.67 mm off) keeps its inlier RMS under 1.5 x the expected, as the
-    RMS of residuals cut at the threshold does; their median gives it away."""
-    V, F, target, space, maker = airway
-    v = _observable_view(maker, 6)
-    cfg = RegisterConfig()
-    T = v.T_ct_from_cloud
+def _tilted(T, v, axis, deg):
     c = sv.apply(T, v.points).mean(axis=0)
     D = np.eye(4)
-    D[:3, :3] = sv.rodrigues(np.array([1.0, 0.0, 0.0]) * np.deg2rad(3.0))
+    D[:3, :3] = sv.rodrigues(np.asarray(axis, float) * np.deg2rad(deg))
     D[:3, 3] = c - D[:3, :3] @ c
-    assert registration_errors_mm(D @ T, v)[0] > 0.5
-    a = assess_pose(v.points, D @ T, target, cfg, space=space, cameras=v.cameras_cloud)
+    return D @ T
+
+
+def test_verdict_fails_a_tilted_pose(airway):
+    """Poses tilted 3 deg about the view's centroid (> 0.5 mm off) keep residuals that look
+    right; the verdict still fails every one (a refinement moves them back)."""
+    V, F, target, space, maker = airway
+    v = _observable_view(maker, 6, min_eig=0.03)
+    cfg = RegisterConfig()
+    assert assess_pose(v.points, v.T_ct_from_cloud, target, cfg, space=space, cameras=v.cameras_cloud).success
+    for axis in np.eye(3):
+        T = _tilted(v.T_ct_from_cloud, v, axis, 3.0)
+        if registration_errors_mm(T, v)[0] <= 0.5:
+            continue
+        a = assess_pose(v.points, T, target, cfg, space=space, cameras=v.cameras_cloud)
+        assert not a.success, (axis, a)
+
+
+def test_verdict_median_check_fails_residuals_spread_up_to_the_threshold(airway):
+    """The residual checks alone (the minimum and predicted-error checks off): a pose tilted
+    3 deg (0.67 mm off) keeps its inlier RMS under 1.5 x the expected, as the RMS of residuals
+    cut at the threshold does; their median gives it away."""
+    V, F, target, space, maker = airway
+    v = _observable_view(maker, 6)
+    cfg = RegisterConfig(assess_stationary_mm=0.0, assess_max_predicted_error_mm=10.0)
+    T = _tilted(v.T_ct_from_cloud, v, [1.0, 0.0, 0.0], 3.0)
+    assert registration_errors_mm(T, v)[0] > 0.5
+    a = assess_pose(v.points, T, target, cfg, space=space, cameras=v.cameras_cloud)
     assert a.rms_mm <= cfg.assess_max_rms_ratio * a.expected_rms_mm  # the RMS test alone passes it
     assert not a.success and "inlier median" in a.failure_reason
-    assert assess_pose(v.points, T, target, cfg, space=space, cameras=v.cameras_cloud).success  # the truth passes
+    assert assess_pose(v.points, v.T_ct_from_cloud, target, cfg, space=space, cameras=v.cameras_cloud).success
 
 
 def test_unobservable_view_is_flagged():
