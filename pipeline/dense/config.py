@@ -16,8 +16,10 @@ class DenseConfig:
     """'quality' uses the values below as they are; 'fast' replaces those left at their
     defaults by half the resolution, half the hypotheses and a 3x3 NCC window (~6x faster)."""
 
-    max_image_size_px: int = 320
-    """Longer side of the images the plane sweep works on (pixels)."""
+    max_image_size_px: int = 400
+    """Longer side of the images the plane sweep works on (pixels; smaller frames are not
+    enlarged). The cloud's voxel is one working pixel, so its point count grows with the square of
+    this and the time about as fast: on sinus-seq35 320 / 400 / 480 px give 65k / 112k / 173k points."""
 
     num_hypotheses: int = 64
     """Inverse-depth planes of the coarse sweep (at ``coarse_scale`` resolution)."""
