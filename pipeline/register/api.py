@@ -371,6 +371,7 @@ def register_points(
         margin=margin,
         eig_ratio=verdict.eig_ratio,
         expected_rms_mm=verdict.expected_rms_mm,
+        predicted_error_mm=verdict.predicted_error_mm,
     )
     log.debug("registration: %s", {k: v for k, v in reg.to_json().items() if k != "history"})
     return reg
