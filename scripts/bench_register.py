@@ -163,6 +163,10 @@ def main() -> int:
 
     cfg = RegisterConfig(threads=args.threads)
     results, all_rows = {}, []
+    try:  # the code measured is the checkout's at the start (it may move on during a long run)
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+    except OSError:
+        commit = ""
     for name in args.targets:
         V, F = _mesh(name)
         t0 = time.perf_counter()
@@ -236,10 +240,6 @@ def main() -> int:
             b = [x for x in xs if lo <= x["confidence"] < hi]
             if b:
                 calib[f"{m} {lo:.2f}-{min(hi, 1):.2f}"] = {"n": len(b), "within_0.5mm": float(np.mean([x["err_mm"] <= OK_MM for x in b]))}
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
-    except OSError:
-        commit = ""
     out = {"bench": "register_views", "commit": commit, "python": platform.python_version(), "numpy": np.__version__,
            "open3d": o3d.__version__, "threads": args.threads, "views_per_target": args.views, "seed": args.seed,
            "peer_views": args.peer_views, "load_average": list(__import__("os").getloadavg()),
