@@ -110,3 +110,23 @@ def make_workspace(phantom_dir: Path, frames_dir: Path, out: Path, *, noise_rel:
             d[~masks[n]] = 0
             write_colmap_array(dm_dir / f"{n}.png.geometric.bin", d)
     return out
+
+
+def split_model(workspace: Path, sfm_dir: Path, keeps) -> list:
+    """Write ``workspace/sparse/0`` as SfM fragments: ``sfm_dir/fragments/<k>/model`` holds the
+    images whose ids are in ``keeps[k]`` (the others deregistered), ``sfm_dir/model`` fragment 0.
+    Returns the fragment models (``pycolmap.Reconstruction``)."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(Path(workspace) / "sparse" / "0"))
+    out = []
+    for k, keep in enumerate(keeps):
+        small = pycolmap.Reconstruction(rec)
+        for i in list(small.reg_image_ids()):
+            if i not in keep:
+                small.deregister_frame(small.image(i).frame_id)
+        (sfm_dir / "fragments" / str(k) / "model").mkdir(parents=True)
+        small.write_binary(str(sfm_dir / "fragments" / str(k) / "model"))
+        out.append(small)
+    shutil.copytree(sfm_dir / "fragments" / "0" / "model", sfm_dir / "model")
+    return out

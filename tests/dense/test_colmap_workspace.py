@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from pipeline.cli import main
-from tests.dense.colmap_workspace import make_workspace
+from tests.dense.colmap_workspace import make_workspace, split_model
 
 
 @pytest.fixture(scope="module")
@@ -162,21 +162,12 @@ def test_run_needs_a_video_or_a_workspace(tmp_path, capsys):
 def test_report_lists_each_fragment(workspace, tmp_path):
     """Two fragments in the sfm layout (``fragments/<k>/model``): each is reported on its own;
     the main dense folder belongs to the largest, another's to ``dense/fragments/<k>``."""
-    import pycolmap
 
     from pipeline.io_utils import write_json
     from pipeline.report.reconstruction import RunDirs, fragments
 
-    rec = pycolmap.Reconstruction(str(workspace / "sparse" / "0"))
     sfm = tmp_path / "sfm"
-    for k, keep in enumerate((range(1, 13), range(13, 21))):
-        small = pycolmap.Reconstruction(rec)
-        for i in list(small.reg_image_ids()):
-            if i not in keep:
-                small.deregister_frame(small.image(i).frame_id)
-        (sfm / "fragments" / str(k) / "model").mkdir(parents=True)
-        small.write_binary(str(sfm / "fragments" / str(k) / "model"))
-    shutil.copytree(sfm / "fragments" / "0" / "model", sfm / "model")
+    split_model(workspace, sfm, (range(1, 13), range(13, 21)))
     write_json(sfm / "sfm.json", {"fragments": [{"id": 0, "path": "fragments/0", "registered": 12},
                                                 {"id": 1, "path": "fragments/1", "registered": 8}]})
     dense = tmp_path / "dense"

@@ -15,31 +15,21 @@ import numpy as np
 import pytest
 
 from pipeline.dense import DenseConfig, run
-from tests.dense.colmap_workspace import make_workspace
+from tests.dense.colmap_workspace import make_workspace, split_model
 
 
 @pytest.fixture(scope="module")
 def split_sfm(small_phantom_run, tmp_path_factory):
     """An sfm folder with two fragments (keyframes 1-12 and 13-20 of the true path)."""
-    import pycolmap
 
     from pipeline.io_utils import write_json
 
     root = small_phantom_run
     ws = make_workspace(root / "ph", root / "frames", tmp_path_factory.mktemp("ws") / "ws", depth_maps=False)
-    rec = pycolmap.Reconstruction(str(ws / "sparse" / "0"))
     sfm = tmp_path_factory.mktemp("split") / "sfm"
-    frags = []
-    for k, keep in enumerate((range(1, 13), range(13, 21))):
-        small = pycolmap.Reconstruction(rec)
-        for i in list(small.reg_image_ids()):
-            if i not in keep:
-                small.deregister_frame(small.image(i).frame_id)
-        (sfm / "fragments" / str(k) / "model").mkdir(parents=True)
-        small.write_binary(str(sfm / "fragments" / str(k) / "model"))
-        frags.append({"id": k, "path": f"fragments/{k}", "registered": small.num_reg_images(),
-                      "frames": sorted(small.image(i).name.rsplit(".", 1)[0] for i in small.reg_image_ids())})
-    shutil.copytree(sfm / "fragments" / "0" / "model", sfm / "model")
+    frags = [{"id": k, "path": f"fragments/{k}", "registered": small.num_reg_images(),
+              "frames": sorted(small.image(i).name.rsplit(".", 1)[0] for i in small.reg_image_ids())}
+             for k, small in enumerate(split_model(ws, sfm, (range(1, 13), range(13, 21))))]
     write_json(sfm / "sfm.json", {"fragments": frags})
     return root, sfm, frags
 
