@@ -103,6 +103,11 @@ class Registration:
         }
 
 
+#: the verdict's checks that apply to a bare cloud (no free space without cameras; its margin
+#: and convergence come from the bare search and ICP above)
+_BARE_CLOUD_CHECKS = ("inliers", "rms", "median", "stationary", "observability")
+
+
 def landmark_transform(cloud_landmarks: np.ndarray, ct_landmarks: np.ndarray, with_scale: bool = True) -> np.ndarray:
     """Similarity from >= 3 paired landmarks (cloud units -> CT mm), Umeyama least squares."""
     a = np.asarray(cloud_landmarks, dtype=np.float64).reshape(-1, 3)
@@ -348,9 +353,7 @@ def register_points(
         failures.append(f"ambiguous: a distinct alternative fits within {margin:.0%} of the best")
     # checks of the honest verdict that a bare cloud allows (no free space without cameras)
     verdict = assess_pose(P if len(P) <= 20000 else P[idx_f], T, target, cfg, threads=threads)
-    for msg in verdict.failure_reason.split("; "):
-        if msg.startswith(("unobservable", "inlier RMS", "inlier median", "not at a minimum", "only ")):
-            failures.append(msg)
+    failures += [msg for check, msg in verdict.failures if check in _BARE_CLOUD_CHECKS]
     success = not failures
     reg = Registration(
         T_ct_from_cloud=T,

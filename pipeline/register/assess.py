@@ -114,6 +114,10 @@ class Assessment:
     """Error the deformation allowance could cause along the weakest direction (mm)."""
     relative_rms: float
     checks: dict = field(default_factory=dict)
+    failures: list = field(default_factory=list)
+    """(check, message) of each failed check: 'converged', 'inliers', 'rms', 'median',
+    'relative_rms', 'scale', 'cameras_in_lumen', 'visibility', 'stationary', 'margin',
+    'observability', 'predicted_error'."""
 
 
 def fit_terms(points: np.ndarray, T: np.ndarray, target, cfg, noise_cloud: float, *, space=None,
@@ -180,31 +184,35 @@ def assess_pose(points: np.ndarray, T: np.ndarray, target, cfg, *, space=None, c
     if noise_cloud is None:
         noise_cloud = cloud_noise(P)
     f = fit_terms(P, T, target, cfg, noise_cloud, space=space, cameras=cameras, threads=threads)
-    failures = []
+    failures: list[tuple[str, str]] = []  # (check, message), in the order the checks run
+
+    def fail(check: str, message: str) -> None:
+        failures.append((check, message))
+
     if not converged:
-        failures.append(f"did not converge ({reason})")
+        fail("converged", f"did not converge ({reason})")
     if f["inlier_fraction"] < cfg.min_inlier_fraction:
-        failures.append(f"only {f['inlier_fraction']:.0%} of the points lie within {f['threshold_mm']:.2g} mm "
+        fail("inliers", f"only {f['inlier_fraction']:.0%} of the points lie within {f['threshold_mm']:.2g} mm "
                         f"({cfg.assess_inlier_sigmas:g} x the expected {f['expected_rms_mm']:.2g} mm) of the CT")
     if not (f["rms_mm"] <= cfg.assess_max_rms_ratio * f["expected_rms_mm"]):
-        failures.append(f"inlier RMS {f['rms_mm']:.3g} mm > {cfg.assess_max_rms_ratio:g} x the expected {f['expected_rms_mm']:.2g} mm")
+        fail("rms", f"inlier RMS {f['rms_mm']:.3g} mm > {cfg.assess_max_rms_ratio:g} x the expected {f['expected_rms_mm']:.2g} mm")
     # the RMS of residuals cut at the inlier threshold stays small even when they spread evenly
     # up to it (a wrong pose that grazes the walls); their median does not: a Gaussian with
     # assess_max_rms_ratio x the expected RMS has its median at 0.674 x that
     max_median = 0.674 * cfg.assess_max_rms_ratio * f["expected_rms_mm"]
     if not (f["median_mm"] <= max_median):
-        failures.append(f"inlier median distance {f['median_mm']:.3g} mm > {max_median:.2g} mm (residuals spread "
-                        f"evenly up to the inlier threshold, not like noise of {f['expected_rms_mm']:.2g} mm)")
+        fail("median", f"inlier median distance {f['median_mm']:.3g} mm > {max_median:.2g} mm (residuals spread "
+                       f"evenly up to the inlier threshold, not like noise of {f['expected_rms_mm']:.2g} mm)")
     if not (f["relative_rms"] <= cfg.max_relative_rms) and not (space is not None and cameras is not None):
         # (the bare cloud's sanity check; with cameras the expected residual above is the test)
-        failures.append(f"RMS is {f['relative_rms']:.3f} of the cloud radius > {cfg.max_relative_rms}")
+        fail("relative_rms", f"RMS is {f['relative_rms']:.3f} of the cloud radius > {cfg.max_relative_rms}")
     if not (cfg.min_scale <= f["scale"] <= cfg.max_scale):
-        failures.append(f"scale {f['scale']:.3g} outside [{cfg.min_scale}, {cfg.max_scale}]")
+        fail("scale", f"scale {f['scale']:.3g} outside [{cfg.min_scale}, {cfg.max_scale}]")
     if not f["cameras_in_lumen"]:
-        failures.append("free space: a camera lies outside the CT lumen or behind a wall")
+        fail("cameras_in_lumen", "free space: a camera lies outside the CT lumen or behind a wall")
     if f["visible_fraction"] < cfg.assess_min_visible_fraction:
-        failures.append(f"free space: only {f['visible_fraction']:.0%} of the inliers are visible from a camera "
-                        "(a CT wall lies between them)")
+        fail("visibility", f"free space: only {f['visible_fraction']:.0%} of the inliers are visible from a camera "
+                           "(a CT wall lies between them)")
     ref = P[:: max(1, len(P) // 256)]
     if cfg.assess_stationary_mm > 0 and f["inliers"].sum() >= 7:
         from pipeline.register.icp import fine_options, run_icp
@@ -214,8 +222,8 @@ def assess_pose(points: np.ndarray, T: np.ndarray, target, cfg, *, space=None, c
         d = sv.apply(T_min, ref) - sv.apply(T, ref)
         moved = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
         if moved > cfg.assess_stationary_mm:
-            failures.append(f"not at a minimum of the fit: a refinement moves it by {moved:.2g} mm "
-                            f"(> {cfg.assess_stationary_mm:g})")
+            fail("stationary", f"not at a minimum of the fit: a refinement moves it by {moved:.2g} mm "
+                               f"(> {cfg.assess_stationary_mm:g})")
     margin = 1.0
     for Ta in alternatives:
         d = sv.apply(Ta, ref) - sv.apply(T, ref)
@@ -225,12 +233,12 @@ def assess_pose(points: np.ndarray, T: np.ndarray, target, cfg, *, space=None, c
         m = (f["fit_score"] - fa["fit_score"]) / max(f["fit_score"], fa["fit_score"], 1e-300)
         margin = min(margin, float(m))
     if margin < cfg.assess_min_margin:
-        failures.append(f"ambiguous: a pose more than {cfg.assess_distinct_mm:g} mm away fits within {max(margin, 0):.0%} of the best")
+        fail("margin", f"ambiguous: a pose more than {cfg.assess_distinct_mm:g} mm away fits within {max(margin, 0):.0%} of the best")
     if f["eig_ratio"] < cfg.min_eig_ratio:
-        failures.append(f"unobservable: the view {weakest_mode(f['weakest'])} (information ratio {f['eig_ratio']:.2g} < {cfg.min_eig_ratio})")
+        fail("observability", f"unobservable: the view {weakest_mode(f['weakest'])} (information ratio {f['eig_ratio']:.2g} < {cfg.min_eig_ratio})")
     if not (f["predicted_error_mm"] <= cfg.assess_max_predicted_error_mm):
-        failures.append(f"weakly observable: the deformation allowance alone could move it by ~{f['predicted_error_mm']:.2g} mm "
-                        f"(> {cfg.assess_max_predicted_error_mm:g}); the view {weakest_mode(f['weakest'])}")
+        fail("predicted_error", f"weakly observable: the deformation allowance alone could move it by ~{f['predicted_error_mm']:.2g} mm "
+                                f"(> {cfg.assess_max_predicted_error_mm:g}); the view {weakest_mode(f['weakest'])}")
     success = not failures
     conf = 0.0
     if success:
@@ -238,9 +246,9 @@ def assess_pose(points: np.ndarray, T: np.ndarray, target, cfg, *, space=None, c
                      * min(1.0, cfg.assess_max_predicted_error_mm / max(2 * f["predicted_error_mm"], 1e-300)))
         conf = max(conf, 1e-3)
     return Assessment(
-        success=success, confidence=conf, failure_reason="; ".join(failures), fit_score=f["fit_score"],
+        success=success, confidence=conf, failure_reason="; ".join(m for _, m in failures), fit_score=f["fit_score"],
         inlier_fraction=f["inlier_fraction"], inlier_threshold_mm=f["threshold_mm"], rms_mm=f["rms_mm"],
         expected_rms_mm=f["expected_rms_mm"], cloud_noise_mm=f["noise_mm"], visible_fraction=f["visible_fraction"],
         cameras_in_lumen=f["cameras_in_lumen"], eig_ratio=f["eig_ratio"], margin=margin, predicted_error_mm=f["predicted_error_mm"], relative_rms=f["relative_rms"],
-        checks={"free_space_tested": space is not None and cameras is not None},
+        checks={"free_space_tested": space is not None and cameras is not None}, failures=failures,
     )
