@@ -1,16 +1,14 @@
-"""``endorecon demo``: build a small built-in phantom (video + CT) and run the whole pipeline on it.
+"""The demo: a small built-in phantom (video + CT) and the whole pipeline run on it.
 
-The phantom is made into ``<out>/phantom/`` (skipped on rerun when its config is unchanged), then
-``run`` goes frames -> sfm -> dense -> ct (from the phantom's CT *volume*) -> register (from the
-automatic initialisation) -> evaluate (against the phantom's ground truth) -> report.
+``run_demo`` makes the phantom into ``<out>/phantom/`` (skipped on rerun when its config is
+unchanged), then runs frames -> sfm -> dense -> ct (from the phantom's CT *volume*) -> register
+(from the automatic initialisation) -> evaluate (against the phantom's ground truth) -> report.
+The command is ``endorecon demo`` (``pipeline.cli.demo``).
 """
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
-
-HELP = "make a small phantom (video + CT) and run the whole pipeline on it, with accuracy against ground truth"
 
 #: The demo's preset, layered under the user's --config and --set: a small phantom and a fast
 #: dense preset so that the whole run takes a few minutes on two cores.
@@ -24,11 +22,6 @@ DEMO_PRESET: dict = {
         "airway": {"bifurcation": True, "ellipticity": 0.25, "bump_amplitude": 0.1, "radius_variation": 0.2},
     },
 }
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", type=Path, default=Path("runs/demo"), help="run folder (default runs/demo; a rerun resumes)")
-    p.add_argument("--force", action="append", default=[], metavar="STAGE", help="rerun STAGE and what follows")
 
 
 def run_demo(cfg, out: Path, force: list[str] | None = None):
@@ -53,15 +46,3 @@ def run_demo(cfg, out: Path, force: list[str] | None = None):
         ground_truth=pdir,
     )
     return run_pipeline(cfg, inputs, out, force=[f for f in (force or []) if f != "phantom"] or None)
-
-
-def main(args: argparse.Namespace, cfg) -> int:
-    from pipeline.config import load_config
-    from pipeline.log import get_logger
-    from pipeline.run_cli import summarise
-
-    cfg = load_config(args.config, args.overrides, base=DEMO_PRESET)
-    result = run_demo(cfg, args.out, args.force)
-    summarise(result, get_logger("pipeline.demo"))
-    rg = result.summaries.get("register") or {}
-    return 0 if rg.get("success", False) else 3

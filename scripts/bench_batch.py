@@ -45,7 +45,7 @@ def _cli(args: list[str], env: dict | None = None) -> tuple[float, subprocess.Co
 
 
 def _thread_sets(threads: int) -> list[str]:
-    from pipeline.batch.cli import thread_overrides
+    from pipeline.batch.manifest import thread_overrides
 
     out = []
     for kv in thread_overrides(threads):

@@ -74,8 +74,25 @@ def test_all_commands_registered(capsys):
     with pytest.raises(SystemExit):
         main(["--help"])
     out = capsys.readouterr().out
-    for name in ("run", "demo", "phantom", "reconstruct", "ct-mesh", "register", "errormap", "config"):
+    for name in ("run", "demo", "phantom", "reconstruct", "ct", "ct-mesh", "register", "report", "errormap", "export",
+                 "config", "batch", "phantom-cohort"):
         assert name in out, f"sub-command {name} missing from --help"
+
+
+@pytest.mark.parametrize("alias, name", [("ct-mesh", "ct"), ("errormap", "report")])
+def test_earlier_command_names_are_aliases(capsys, alias, name):
+    """An earlier name runs the same command, and its usage and errors name the command as typed."""
+    from pipeline.cli import build_parser
+
+    parser = build_parser()
+    args = parser.parse_args([alias, "in.ply", "--out", "o"])
+    assert args._module is parser.parse_args([name, "in.ply", "--out", "o"])._module
+    assert args._module.__name__ == f"pipeline.cli.{name}"
+    with pytest.raises(SystemExit) as exc:
+        main([alias])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"endorecon {alias}: error: ") and f"'endorecon {alias} --help'" in err[0]
 
 
 #: every command that writes an output folder, with its other required arguments (the inputs need
@@ -85,8 +102,10 @@ OUT_COMMANDS = {
     "demo": [],
     "phantom": [],
     "reconstruct": ["in.mp4", "--intrinsics", "calib.yaml"],
+    "ct": ["ct.stl"],
     "ct-mesh": ["ct.stl"],
     "register": ["cloud.ply", "--ct", "ct_mesh.ply"],
+    "report": ["cloud.ply"],
     "errormap": ["cloud.ply"],
     "export": ["runs/x", "--slicer"],  # its output folder option is --slicer
     "batch": ["cohort.yaml"],

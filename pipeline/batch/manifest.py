@@ -31,12 +31,13 @@ from typing import Any
 
 import yaml
 
-from pipeline.config import Config, ConfigError, from_dict, merge, parse_override, to_dict
+from pipeline.config import Config, ConfigError, from_dict, iter_fields, merge, parse_override, to_dict
 from pipeline.errors import InputError
 
 #: keys a case (or the defaults) may hold
 CASE_KEYS = ("name", "video", "frames", "intrinsics", "ct", "mask", "colmap", "ground_truth", "config", "set")
 _PATH_KEYS = ("video", "frames", "intrinsics", "mask", "colmap", "ground_truth")
+_THREAD_KEYS = ("run.threads", "sfm.num_threads", "dense.num_threads", "register.threads")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]{0,127}$")
 
 
@@ -136,6 +137,12 @@ def _case_config(base_data: dict, defaults: dict, entry: dict, extra_overrides: 
         return from_dict(Config, cfg_data)
     except ConfigError as exc:
         raise InputError(f"{where}: {exc}") from None
+
+
+def thread_overrides(threads: int) -> list[str]:
+    """``key=value`` setting every stage thread key that this version's config has to ``threads``."""
+    keys = {k for k, _, _ in iter_fields()}
+    return [f"{k}={threads}" for k in _THREAD_KEYS if k in keys]
 
 
 def load_manifest(path: str | Path, base_config: Config | None = None,

@@ -1,6 +1,6 @@
 """Endoscopy digital phantom: procedural or mesh airway, rendered video, CT volume, ground truth.
 
-Public API (imported lazily so that ``pipeline.phantom.cli`` stays cheap to import)::
+Public API (imported lazily so that the ``endorecon phantom`` command stays cheap to import)::
 
     from pipeline.phantom import run, load_ground_truth, make_airway, load_airway_mesh
     res = run(PhantomConfig(seed=1), out_dir=Path("phantom"))

@@ -45,9 +45,8 @@ def cohort(tmp_path_factory):
 def first_batch(cohort, tmp_path_factory):
     from distributed import Client, LocalCluster
 
-    from pipeline.batch.cli import thread_overrides
     from pipeline.batch.engine import BatchOptions, run_batch
-    from pipeline.batch.manifest import load_manifest
+    from pipeline.batch.manifest import load_manifest, thread_overrides
     from pipeline.batch.report import write_batch_report
 
     out = tmp_path_factory.mktemp("runs") / "COHORT"

@@ -174,7 +174,7 @@ def test_cli_module(tmp_path):
     import trimesh
 
     from pipeline.config import Config
-    from pipeline.ct import cli
+    from pipeline.cli import ct as cli
 
     V, F = open_cylinder()
     trimesh.Trimesh(V, F).export(tmp_path / "m.stl")

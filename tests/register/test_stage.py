@@ -80,7 +80,7 @@ def test_bad_files(tmp_path):
 
 def test_cli_module(tmp_path, tube_scene):
     from pipeline.config import Config
-    from pipeline.register import cli
+    from pipeline.cli import register as cli
 
     p = make_problem(tube_scene.tube, 23, n_points=4000)
     cloud, mesh = _write(tmp_path, tube_scene, p)

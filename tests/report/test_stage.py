@@ -159,7 +159,7 @@ def test_cli_errormap(tmp_path, scene, capsys):
     import argparse
 
     from pipeline.config import Config
-    from pipeline.report import cli
+    from pipeline.cli import report as cli
 
     p = argparse.ArgumentParser()
     cli.add_arguments(p)

@@ -4,31 +4,14 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING
+
+from pipeline.cli.common import size_arg
 
 if TYPE_CHECKING:  # pragma: no cover
     import pipeline.config
 
 HELP = "generate a digital endoscopy phantom (video, intrinsics, CT volume, CT mesh, ground truth)"
-
-
-def size_arg(min_px: int, example: str) -> Callable[[str], tuple[int, int]]:
-    """An argparse ``type`` for ``--size WxH``: ``(width, height)`` in pixels, each at least ``min_px``.
-
-    ``example`` is the size the error message suggests (e.g. ``"320x256"``).
-    """
-
-    def _size(text: str) -> tuple[int, int]:
-        try:
-            w, h = (int(v) for v in text.lower().split("x"))
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"--size {text!r}: use WxH, e.g. {example}") from None
-        if w < min_px or h < min_px:
-            raise argparse.ArgumentTypeError(f"--size {text!r}: width and height must be at least {min_px}")
-        return w, h
-
-    return _size
-
 
 _size = size_arg(16, "320x256")
 

@@ -1,5 +1,7 @@
 """The ``endorecon`` command: a thin layer over importable functions.
 
+One module per command in this package (``pipeline.cli.<command>``), each with ``HELP``,
+``add_arguments(parser)`` and ``main(args, cfg)``; the work lives in the stages' ``run()``.
 Global options (``--config FILE``, ``--set key=value``, ``-v``/``-q``) may stand before or after
 the sub-command. A user mistake prints one line that says what to do and exits with 2; an
 interruption exits with 130 and the same command resumes.
@@ -16,19 +18,26 @@ from typing import Sequence
 from pipeline import __version__
 from pipeline.errors import UserError
 
-#: sub-command -> module with HELP, add_arguments(parser) and main(args, cfg)
+#: sub-command -> module with HELP, add_arguments(parser) and main(args, cfg); a command that runs
+#: one stage has the stage's name
 COMMANDS: dict[str, str] = {
-    "run": "pipeline.run_cli",
-    "demo": "pipeline.demo",
-    "phantom": "pipeline.phantom.cli",
-    "reconstruct": "pipeline.reconstruct_cli",
-    "ct-mesh": "pipeline.ct.cli",
-    "register": "pipeline.register.cli",
-    "errormap": "pipeline.report.cli",
-    "export": "pipeline.export.cli",
-    "config": "pipeline.config_cli",
-    "batch": "pipeline.batch.cli",
-    "phantom-cohort": "pipeline.batch.phantom_cli",
+    "run": "pipeline.cli.run",
+    "demo": "pipeline.cli.demo",
+    "phantom": "pipeline.cli.phantom",
+    "reconstruct": "pipeline.cli.reconstruct",
+    "ct": "pipeline.cli.ct",
+    "register": "pipeline.cli.register",
+    "report": "pipeline.cli.report",
+    "export": "pipeline.cli.export",
+    "config": "pipeline.cli.config",
+    "batch": "pipeline.cli.batch",
+    "phantom-cohort": "pipeline.cli.phantom_cohort",
+}
+
+#: earlier names of commands, still accepted
+ALIASES: dict[str, tuple[str, ...]] = {
+    "ct": ("ct-mesh",),
+    "report": ("errormap",),
 }
 
 
@@ -37,6 +46,17 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> None:  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+class _Commands(argparse._SubParsersAction):
+    """Sub-commands whose usage and error lines name the command as typed, an alias included
+    (argparse names the first name only: ``endorecon ct-mesh`` would say ``endorecon ct: error``)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):  # type: ignore[override]
+        sub = self._name_parser_map.get(values[0]) if values else None
+        if sub is not None:
+            sub.prog = f"{self._prog_prefix} {values[0]}"
+        super().__call__(parser, namespace, values, option_string)
 
 
 def _common(parser: argparse.ArgumentParser, suppress: bool) -> None:
@@ -59,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"endorecon {__version__}")
     _common(parser, suppress=False)
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser, action=_Commands)
     for name, module_name in COMMANDS.items():
         try:
             module = importlib.import_module(module_name)
@@ -67,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
             if exc.name == module_name:  # command not built in this version
                 continue
             raise
-        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        p = sub.add_parser(name, aliases=ALIASES.get(name, ()), help=module.HELP, description=module.HELP)
         module.add_arguments(p)
         _common(p, suppress=True)
         p.set_defaults(_module=module)
@@ -122,6 +142,3 @@ def entrypoint() -> None:
     """Console-script entry point."""
     sys.exit(main())
 
-
-if __name__ == "__main__":
-    entrypoint()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pipeline.phantom.cli import size_arg
+from pipeline.cli.common import size_arg
 
 HELP = "make a cohort of phantom cases (varied seeds, anatomies, appearance) and its cohort.yaml"
 

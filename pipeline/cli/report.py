@@ -1,4 +1,4 @@
-"""``endorecon errormap``: error maps, statistics, plots and report.html of a reconstruction."""
+"""``endorecon report`` (earlier name ``errormap``): error maps, statistics, plots and report.html of a reconstruction."""
 
 from __future__ import annotations
 

@@ -16,8 +16,6 @@ from pathlib import Path
 
 HELP = "run every case of a cohort manifest (cohort.yaml) on Dask, with a cohort report (cohort.html/csv/json)"
 
-_THREAD_KEYS = ("run.threads", "sfm.num_threads", "dense.num_threads", "register.threads")
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("manifest", type=Path, metavar="cohort.yaml", help="cohort manifest (defaults: + cases:); see docs/batch.md")
@@ -29,14 +27,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--retries", type=int, default=1, metavar="K",
                    help="retries of a task whose worker crashed or died (user-level failures are final; default 1)")
     p.add_argument("--no-dashboard", action="store_true", help="do not serve the Dask dashboard of the local cluster")
-
-
-def thread_overrides(threads: int) -> list[str]:
-    """``key=value`` setting every stage thread key that this version's config has to ``threads``."""
-    from pipeline.config import iter_fields
-
-    keys = {k for k, _, _ in iter_fields()}
-    return [f"{k}={threads}" for k in _THREAD_KEYS if k in keys]
 
 
 class _Display:
@@ -108,7 +98,7 @@ class _Display:
 
 def main(args: argparse.Namespace, cfg) -> int:
     from pipeline.batch.engine import BatchOptions, run_batch
-    from pipeline.batch.manifest import load_manifest
+    from pipeline.batch.manifest import load_manifest, thread_overrides
     from pipeline.batch.report import write_batch_report
     from pipeline.errors import UserError
     from pipeline.log import _state, get_logger

@@ -1,4 +1,4 @@
-"""``endorecon ct-mesh``: CT mesh or volume -> ``ct_mesh.ply`` (mm, normals into the lumen)."""
+"""``endorecon ct`` (earlier name ``ct-mesh``): CT mesh or volume -> ``ct_mesh.ply`` (mm, normals into the lumen)."""
 
 from __future__ import annotations
 

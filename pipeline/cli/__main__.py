@@ -1,0 +1,5 @@
+"""``python -m pipeline.cli`` runs the ``endorecon`` command (as ``python -m pipeline`` does)."""
+
+from pipeline.cli import entrypoint
+
+entrypoint()
