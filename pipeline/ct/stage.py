@@ -13,17 +13,12 @@ from pipeline.ct.config import CtConfig
 from pipeline.ct.mesh_io import UNIT_TO_MM, load_ct_mesh, mesh_suffix, save_mesh_ply
 from pipeline.ct.volume import extract_airway, is_volume, orient_into_air, read_volume
 from pipeline.errors import InputError
+from pipeline.io.mesh import check_units
 from pipeline.io_utils import atomic_path, write_json
 from pipeline.log import get_logger
 from pipeline.mesh_utils import decimate, vertex_normals
 
 log = get_logger(__name__)
-
-# plausible size (largest bounding-box side, mm) of an airway segment in a CT
-_MIN_PLAUSIBLE_MM = 2.0
-_SMALL_MM = 30.0
-_LARGE_MM = 1000.0
-_MAX_PLAUSIBLE_MM = 5000.0
 
 
 @dataclass
@@ -41,22 +36,6 @@ class CtResult:
     extent_mm: list[float]
     """Bounding-box size (mm)."""
     warnings: list[str] = field(default_factory=list)
-
-
-def check_units(extent_mm: np.ndarray, units: str, name: str) -> list[str]:
-    """Raise on an impossible airway size, return warnings for a suspicious one."""
-    size = float(np.max(extent_mm))
-    if size < _MIN_PLAUSIBLE_MM:
-        factor = {"mm": "metres; pass --units m", "cm": "metres; pass --units m", "m": "far too small even in metres"}[units]
-        raise InputError(f"{name}: the mesh spans only {size:.3g} mm with --units {units}; looks like {factor}")
-    if size > _MAX_PLAUSIBLE_MM:
-        raise InputError(f"{name}: the mesh spans {size:.4g} mm with --units {units}; too large for an airway: "
-                         "looks like a smaller unit read with a larger one; pass --units cm or --units mm")
-    if size < _SMALL_MM:
-        return [f"{name}: spans only {size:.3g} mm with --units {units}; if this is a whole airway it looks like centimetres (pass --units cm)"]
-    if size > _LARGE_MM:
-        return [f"{name}: spans {size:.4g} mm with --units {units}; large for an airway (wrong --units?)"]
-    return []
 
 
 def _load_meshes(cfg: CtConfig, sources: list[Path]) -> tuple[np.ndarray, np.ndarray]:

@@ -1,6 +1,6 @@
 """Decoding VTK XML ``DataArray`` elements (the arrays of a ``.vtp`` file).
 
-Shared by the CT mesh reader (:mod:`pipeline.ct.mesh_io`, any uncompressed VTP) and the Slicer
+Shared by the mesh reader (:mod:`pipeline.io.mesh`, any uncompressed VTP) and the Slicer
 export (:mod:`pipeline.export.slicer`, which reads back the report's VTP files).
 """
 
