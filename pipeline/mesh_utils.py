@@ -1,4 +1,5 @@
-"""Triangle-mesh helpers shared by the ct and report stages: vertex normals and quadric decimation."""
+"""Triangle-mesh helpers shared by the ct and report stages: vertex normals, merging coinciding vertices
+and quadric decimation."""
 
 from __future__ import annotations
 
@@ -17,6 +18,18 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         np.add.at(out, faces[:, k], n)
     norm = np.linalg.norm(out, axis=1, keepdims=True)
     return np.divide(out, norm, out=np.zeros_like(out), where=norm > 0)
+
+
+def merge_coincident_vertices(vertices: np.ndarray, faces: np.ndarray, tolerance: float
+                              ) -> tuple[np.ndarray, np.ndarray]:
+    """Merge vertices that fall in one cell of a grid of ``tolerance`` (STL stores each triangle's corners).
+
+    Returns ``(vertices, faces)``: the first vertex of each cell, in the cells' sorted order, and
+    the faces re-indexed to them (degenerate faces are kept: the caller decides).
+    """
+    q = np.round(vertices / tolerance).astype(np.int64)
+    _, first, inverse = np.unique(q, axis=0, return_index=True, return_inverse=True)
+    return vertices[first], inverse.reshape(-1)[faces]
 
 
 def decimate(vertices: np.ndarray, faces: np.ndarray, max_faces: int, values: dict[str, np.ndarray] | None = None):

@@ -19,7 +19,7 @@ _size = size_arg(16, "320x256")
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--mesh", type=Path, action="append", default=None,
-                   help="airway surface file (STL, STL.gz, PLY, OBJ); repeat to merge patches, entry first "
+                   help="airway surface file (STL, PLY, OBJ, OFF, VTK, VTP, optionally .gz); repeat to merge patches, entry first "
                         "(default: the procedural airway)")
     p.add_argument("--units", choices=["mm", "cm", "m"], default="mm", help="units of --mesh (default mm)")
     p.add_argument("--frames", type=int, default=None, help="number of frames (phantom.endoscope.frames)")

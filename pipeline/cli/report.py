@@ -16,8 +16,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("cloud", type=Path, metavar="CLOUD",
                    help="dense cloud PLY (SfM units, or CT mm without --registration)")
     p.add_argument("--ct", type=Path, default=None, metavar="CT_MESH",
-                   help="CT mesh PLY in mm, vertex normals into the lumen "
-                        "(without it: a report of the reconstruction alone)")
+                   help="CT mesh: ct_mesh.ply of the ct stage, or any STL/PLY/OBJ/OFF/VTK/VTP (.gz ok) whose "
+                        "normals or winding face the lumen (without it: a report of the reconstruction alone)")
+    p.add_argument("--units", default="mm", choices=["mm", "cm", "m"], help="units of the CT mesh (default mm)")
     p.add_argument("--registration", type=Path, default=None, help="registration.json with T_ct_from_cloud")
     p.add_argument("--surface", type=Path, default=None, metavar="S", help="surface mesh PLY (SfM units)")
     p.add_argument("--cameras", type=Path, default=None, metavar="C", help="cameras.json (SfM units)")
@@ -39,7 +40,7 @@ def main(args: argparse.Namespace, cfg: "pipeline.config.Config") -> int:
             raise ConfigError(f"--max-distance must be > 0 mm, got {args.max_distance}")
         rcfg.max_distance_mm = float(args.max_distance)
     res = run(rcfg, out_dir=args.out, cloud=args.cloud, ct_mesh=args.ct, registration=args.registration,
-              surface=args.surface, cameras=args.cameras)
+              surface=args.surface, cameras=args.cameras, units=args.units)
     if res.mode == "ct":
         line = (f"RMS {res.rms_mm:.3f} mm, median {res.median_mm:.3f} mm, p95 {res.p95_mm:.3f} mm, "
                 f"inliers {100 * res.inlier_fraction:.1f} %, coverage {res.coverage_percent:.1f} %")

@@ -12,6 +12,7 @@ import numpy as np
 
 from pipeline.errors import InputError
 from pipeline.log import get_logger
+from pipeline.mesh_utils import merge_coincident_vertices
 
 log = get_logger(__name__)
 
@@ -34,11 +35,7 @@ def lumen_votes(vertices: np.ndarray, faces: np.ndarray, face_ids: np.ndarray) -
 
 def _merge_and_drop_degenerate(V: np.ndarray, F: np.ndarray, extent: float, name: str) -> tuple[np.ndarray, np.ndarray]:
     """Merge coinciding vertices, drop degenerate and duplicate faces, then unreferenced vertices."""
-    # merge vertices that coincide to ~1e-9 of the extent (STL stores each triangle's corners)
-    q = np.round(V / (extent * 1e-9)).astype(np.int64)
-    _, first, inverse = np.unique(q, axis=0, return_index=True, return_inverse=True)
-    V = V[first]
-    F = inverse.reshape(-1)[F]
+    V, F = merge_coincident_vertices(V, F, extent * 1e-9)  # to ~1e-9 of the extent
     # degenerate (repeated corner or zero area) and duplicate faces
     ok = (F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])
     tri = V[F]

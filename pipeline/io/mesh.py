@@ -1,9 +1,9 @@
-"""The one surface-mesh reader of every command: STL, PLY, OBJ, OFF (trimesh) and VTK legacy / VTP
-XML (own readers), and the unit checks of a CT mesh.
+"""The one surface-mesh reader of every command: STL, OBJ, OFF (trimesh), PLY (the one PLY reader) and
+VTK legacy / VTP XML (own readers), and the unit checks of a CT mesh.
 
 Any of them may be gzipped (``name.stl.gz``). Coordinates are converted to millimetres with
-the ``units`` option. Used by the ct and register stages (``pipeline.ct.mesh_io.load_ct_mesh`` is
-this :func:`read_mesh`).
+the ``units`` option. Used by the ct, register and report stages (``pipeline.ct.mesh_io.load_ct_mesh``
+is this :func:`read_mesh`).
 """
 
 from __future__ import annotations
@@ -13,11 +13,13 @@ import gzip
 import io
 import re
 import xml.etree.ElementTree as ET
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.errors import InputError
+from pipeline.io.ply import read_ply
 from pipeline.io.vtk_xml import decode_data_array
 
 UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
@@ -68,6 +70,19 @@ def _read_bytes(path: Path) -> bytes:
     return data
 
 
+@dataclass
+class SurfaceMesh:
+    """A triangle mesh as read from a file, in millimetres."""
+
+    vertices_mm: np.ndarray
+    """``(V, 3)`` float64."""
+    faces: np.ndarray
+    """``(F, 3)`` int64."""
+    normals: np.ndarray | None = None
+    """``(V, 3)`` vertex normals stored in the file (a PLY's ``nx ny nz``, e.g. ``ct_mesh.ply``'s
+    into the lumen); None when it has none."""
+
+
 def read_mesh(path: str | Path, units: str = "mm") -> tuple[np.ndarray, np.ndarray]:
     """Read a surface mesh and return ``(vertices_mm (V,3) float64, faces (F,3) int64)``.
 
@@ -76,6 +91,15 @@ def read_mesh(path: str | Path, units: str = "mm") -> tuple[np.ndarray, np.ndarr
 
     Raises:
         InputError: unknown units or format, unreadable or empty file, non-finite coordinates.
+    """
+    mesh = read_surface(path, units)
+    return mesh.vertices_mm, mesh.faces
+
+
+def read_surface(path: str | Path, units: str = "mm") -> SurfaceMesh:
+    """Read a surface mesh with the vertex normals the file stores (see :func:`read_mesh`).
+
+    PLY goes through the one PLY reader (:func:`pipeline.io.ply.read_ply`), which keeps the normals.
     """
     path = Path(path)
     if units not in UNIT_TO_MM:
@@ -86,8 +110,12 @@ def read_mesh(path: str | Path, units: str = "mm") -> tuple[np.ndarray, np.ndarr
     if not suf:
         raise InputError(f"{path}: unsupported mesh format; use STL, PLY, OBJ, OFF, VTK or VTP (optionally .gz)")
     data = _read_bytes(path)
+    N = None
     try:
-        if suf == ".vtk":
+        if suf == ".ply":
+            ply = read_ply(path, data)
+            V, F, N = ply.vertices, (ply.faces if ply.faces is not None else np.zeros((0, 3), np.int64)), ply.normals
+        elif suf == ".vtk":
             V, F = _read_vtk_legacy(data)
         elif suf == ".vtp":
             V, F = _read_vtp(data)
@@ -105,7 +133,9 @@ def read_mesh(path: str | Path, units: str = "mm") -> tuple[np.ndarray, np.ndarr
         raise InputError(f"{path} has {int((~np.isfinite(V)).any(axis=1).sum())} vertices with NaN/inf coordinates; re-export the mesh")
     if F.min() < 0 or F.max() >= len(V):
         raise InputError(f"{path} has faces that index missing vertices; the file is corrupt")
-    return V * UNIT_TO_MM[units], F
+    if N is not None and (N.shape != V.shape or not np.isfinite(N).all()):
+        N = None  # unusable normals: the caller falls back to the winding
+    return SurfaceMesh(V * UNIT_TO_MM[units], F, N)
 
 
 def _read_trimesh(data: bytes, file_type: str):

@@ -11,6 +11,7 @@ alias kept for old imports).
 
 from __future__ import annotations
 
+import io
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -148,16 +149,20 @@ def _triangulate(polys) -> np.ndarray:
     return np.array(tris, np.int64).reshape(-1, 3)
 
 
-def read_ply(path: str | os.PathLike) -> PlyData:
+def read_ply(path: str | os.PathLike, data: bytes | None = None) -> PlyData:
     """Read a PLY point cloud or triangle mesh with all its vertex properties.
+
+    Args:
+        path: the file; with ``data`` it only names the file in messages.
+        data: the file's bytes when already read (e.g. a decompressed ``.ply.gz``).
 
     Raises:
         InputError: missing, non-PLY, truncated or vertex-less file (the message names it).
     """
     path = Path(path)
-    if not path.is_file():
+    if data is None and not path.is_file():
         raise InputError(f"{path} not found; check the path")
-    with open(path, "rb") as fh:
+    with (io.BytesIO(data) if data is not None else open(path, "rb")) as fh:
         fmt, elements = _parse_header(fh, path)
         data: dict[str, dict] = {}
         for el in elements:

@@ -17,8 +17,6 @@ Example:
 
 from __future__ import annotations
 
-import gzip
-import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +25,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from pipeline.errors import InputError
+from pipeline.io.mesh import check_units, read_mesh
 from pipeline.log import get_logger
 from pipeline.phantom.config import AirwayConfig
 
@@ -379,24 +378,10 @@ def _orient_into_lumen(verts: np.ndarray, faces: np.ndarray, axis_points: np.nda
 
 
 def _read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    import trimesh
-
+    """``(vertices, faces)`` in the file's units, through every command's one mesh reader."""
     if not path.is_file():
-        raise InputError(f"mesh file {path} not found; pass --mesh FILE (STL, STL.gz, PLY, OBJ)")
-    name = path.name.lower()
-    try:
-        if name.endswith(".gz"):
-            with gzip.open(path, "rb") as fh:
-                data = fh.read()
-            kind = Path(name[:-3]).suffix.lstrip(".") or "stl"
-            m = trimesh.load(io.BytesIO(data), file_type=kind, force="mesh", process=False)
-        else:
-            m = trimesh.load(path, force="mesh", process=False)
-    except Exception as exc:  # trimesh raises many types for corrupt files
-        raise InputError(f"cannot read mesh {path}: {exc}; give an STL(.gz), PLY or OBJ triangle mesh") from exc
-    if not hasattr(m, "faces") or len(m.faces) == 0:
-        raise InputError(f"mesh {path} has no triangles")
-    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+        raise InputError(f"mesh file {path} not found; pass --mesh FILE (STL, PLY, OBJ, OFF, VTK or VTP, optionally .gz)")
+    return read_mesh(path, "mm")  # the file's own units: the caller scales
 
 
 def load_airway_mesh(paths: list[str | Path] | str | Path, units: str = "mm", *, cfg: AirwayConfig | None = None
@@ -410,7 +395,7 @@ def load_airway_mesh(paths: list[str | Path] | str | Path, units: str = "mm", *,
     starts at the end nearest to the first file's patch (list the files entry first).
 
     Args:
-        paths: one or more mesh files (STL, STL.gz, PLY, OBJ).
+        paths: one or more mesh files (STL, PLY, OBJ, OFF, VTK, VTP, optionally .gz).
         units: 'mm', 'cm' or 'm'.
         cfg: centreline step (``centerline_step_mm``); defaults to :class:`AirwayConfig`.
     """
@@ -433,6 +418,8 @@ def load_airway_mesh(paths: list[str | Path] | str | Path, units: str = "mm", *,
         fs.append(f + off)
         off += len(v)
     verts, faces = np.concatenate(vs), np.concatenate(fs)
+    for w in check_units(verts.max(axis=0) - verts.min(axis=0), units, ", ".join(p.name for p in paths)):
+        log.warning("%s", w)  # the ct stage's unit checks: a mesh in the wrong units raises
     verts, faces = _merge_vertices(verts, faces)
     centerline = compute_centerline(verts, faces, step_mm=cfg.centerline_step_mm, start_near=first_centroid)
     faces = _orient_into_lumen(verts, faces, centerline)

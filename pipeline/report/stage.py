@@ -16,9 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError
+from pipeline.io.mesh import check_units, mesh_suffix, read_surface
 from pipeline.io_utils import atomic_path, read_json, require_file, write_json, write_text
 from pipeline.log import get_logger
-from pipeline.mesh_utils import decimate
+from pipeline.mesh_utils import decimate, merge_coincident_vertices
 from pipeline.report.config import ReportConfig
 from pipeline.report.errormap import (
     SIGN_CONVENTION,
@@ -171,6 +172,7 @@ def run(
     cameras: Path | None = None,
     extra_metrics: dict | None = None,
     run_dirs=None,
+    units: str = "mm",
 ) -> ReportResult:
     """Write error maps, statistics, plots and ``report.html`` into ``out_dir``.
 
@@ -178,7 +180,9 @@ def run(
         cfg: report configuration.
         out_dir: output folder (created).
         cloud: dense cloud PLY in SfM units (colours/normals/scalars kept).
-        ct_mesh: CT mesh PLY in mm with vertex normals into the lumen; None: reconstruction-only report.
+        ct_mesh: CT mesh (``ct_mesh.ply`` of the ct stage, or any mesh file the ct stage reads: STL,
+            PLY, OBJ, OFF, VTK, VTP, optionally .gz), in ``units``; its vertex normals (else its
+            winding) point into the lumen. None: reconstruction-only report.
         registration: ``registration.json`` with ``T_ct_from_cloud``; None with a CT mesh: the cloud
             is already in CT mm.
         surface: Poisson mesh PLY (SfM units), optional.
@@ -188,6 +192,7 @@ def run(
         run_dirs: :class:`pipeline.report.reconstruction.RunDirs` (frames, sfm, dense folders):
             without a CT mesh the report then shows each SfM fragment (camera path, reprojection
             error, track lengths, frames beside their depth maps, accepted depth per frame).
+        units: units of ``ct_mesh`` ('mm', 'cm', 'm'), checked as the ct stage checks them.
 
     Returns:
         :class:`ReportResult`.
@@ -211,9 +216,7 @@ def run(
         res = _run_reconstruction_only(cfg, out_dir, cloud_data, surf_data, centres, names, reg, extra_metrics,
                                        run_dirs)
     else:
-        ct = read_ply(require_file(ct_mesh, "CT mesh"))
-        if ct.faces is None or len(ct.faces) == 0:
-            raise InputError(f"{ct_mesh} has no triangles; the CT target must be a surface mesh (PLY, mm)")
+        ct = load_ct_target(require_file(ct_mesh, "CT mesh"), units)
         res = _run_ct(cfg, out_dir, cloud_data, surf_data, centres, names, reg, ct, Path(ct_mesh), extra_metrics,
                       reg_dir=Path(registration).parent if registration is not None else None, run_dirs=run_dirs)
     res.seconds = time.perf_counter() - t0
@@ -222,6 +225,26 @@ def run(
     write_json(out_dir / "report.json", summary)
     log.info("report written: %s (%.1f s)", Path(res.report_html).name, res.seconds)
     return res
+
+
+def load_ct_target(path: Path, units: str = "mm") -> PlyData:
+    """The CT mesh of the error map, in mm, through the one mesh reader and the ct stage's unit checks.
+
+    A PLY keeps its vertex normals (``ct_mesh.ply``'s point into the lumen). Other formats have
+    none and their coinciding vertices are merged, as the ct stage merges them: an STL stores each
+    triangle's corners apart, and the CT error map is painted per vertex.
+
+    Raises:
+        InputError: a missing, unknown, corrupt or empty mesh, or a size impossible in ``units``.
+    """
+    mesh = read_surface(path, units)
+    V, F = mesh.vertices_mm, mesh.faces
+    extent = V.max(axis=0) - V.min(axis=0)
+    for w in check_units(extent, units, str(path)):
+        log.warning("%s", w)
+    if mesh_suffix(Path(path)) != ".ply":
+        V, F = merge_coincident_vertices(V, F, float(np.max(extent)) * 1e-9)
+    return PlyData(vertices=V, faces=F, normals=mesh.normals)
 
 
 def signed_color_range(cfg: ReportConfig, signed_mm: np.ndarray) -> float:
@@ -343,10 +366,6 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
     else:
         N = ct.normals
     maxd = float(cfg.max_distance_mm)
-    extent = float(np.max(V.max(axis=0) - V.min(axis=0)))
-    if not 5.0 <= extent <= 2000.0:
-        log.warning("%s spans %.3g units: is it really in mm? (a CT mesh in cm or m gives meaningless errors)",
-                    ct_path, extent)
 
     pts = apply_similarity(T, cloud_data.vertices)
     cloud_normals = _rotate_normals(T, cloud_data.normals)

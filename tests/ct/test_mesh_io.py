@@ -51,6 +51,32 @@ def test_units_and_gzip(tmp_path):
     np.testing.assert_allclose(V_m, 1000 * V_mm)
 
 
+@pytest.mark.parametrize("encoding", ["binary", "ascii", "gz"])
+def test_ply_through_the_one_ply_reader_keeps_normals(tmp_path, encoding):
+    """A PLY written by Open3D (ascii or binary, or gzipped) reads with its vertex normals, in the file's order."""
+    import open3d as o3d
+    import trimesh
+
+    from pipeline.io.mesh import read_surface
+
+    V, F = open_cylinder(sections=10, rings=3)
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F))
+    m.compute_vertex_normals()
+    path = tmp_path / "m.ply"
+    assert o3d.io.write_triangle_mesh(str(path), m, write_ascii=encoding == "ascii", write_vertex_normals=True)
+    if encoding == "gz":
+        path = tmp_path / "m.ply.gz"
+        path.write_bytes(gzip.compress((tmp_path / "m.ply").read_bytes()))
+    mesh = read_surface(path, "cm")
+    other = trimesh.load(tmp_path / "m.ply", process=False)  # another reader of the same file
+    np.testing.assert_allclose(mesh.vertices_mm, 10 * np.asarray(other.vertices), rtol=1e-12)
+    assert np.array_equal(mesh.faces, F) and np.array_equal(mesh.faces, np.asarray(other.faces))
+    np.testing.assert_allclose(mesh.normals, np.asarray(m.vertex_normals), atol=1e-5)  # ascii: 6 digits
+    write_stl = tmp_path / "m.stl"
+    o3d.io.write_triangle_mesh(str(write_stl), m)
+    assert read_surface(write_stl).normals is None  # an STL's facet normals are not vertex normals
+
+
 def test_bad_inputs(tmp_path):
     with pytest.raises(InputError, match="not found"):
         load_ct_mesh(tmp_path / "missing.stl")
