@@ -5,12 +5,13 @@ runs once with its defaults; then the sfm stage runs once per matching variant o
 keyframes. Per row: keyframes, registered frames in the largest model and in all fragments,
 model sizes, 3-D points, mean track length, reprojection error, sfm time, and the camera-centre
 error against the original authors' trajectory (``motion.yaml``) after a similarity fit, as %
-of its path length (rms, median, max).
+of its path length (rms, median, max), and how well the reference's poses explain our image
+observations beside our own poses (:func:`pipeline.sfm.reference.reference_pose_consistency`).
 
 Usage::
 
     OMP_NUM_THREADS=2 nice -n 10 .venv/bin/python scripts/bench_real_sfm.py \\
-        --out benchmarks/real_sfm [--clips sinus-seq381-part1 sinus-seq35] [--variants default sift]
+        --out benchmarks/real_sfm [--clips sinus-seq381-part1 sinus-seq35] [--variants default sift] [--merge]
 
 Writes ``<out>.json`` (rows plus a ``meta`` line: versions, commit, machine) and ``<out>.md``.
 """
@@ -37,7 +38,8 @@ from pipeline.frames import FramesConfig  # noqa: E402
 from pipeline.frames import run as run_frames  # noqa: E402
 from pipeline.sfm import SfmConfig  # noqa: E402
 from pipeline.sfm import run as run_sfm  # noqa: E402
-from pipeline.sfm.reference import centre_error, load_reference_folder  # noqa: E402
+from pipeline.sfm.reference import centre_error, load_reference_folder, load_reference_poses  # noqa: E402
+from pipeline.sfm.reference import reference_pose_consistency  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 
@@ -52,6 +54,15 @@ VARIANTS: dict[str, tuple[str, dict]] = {
                 "such as these", {}),
     "flow-halfres": ("SIFT + flow with DIS at half resolution (medium preset)",
                      {"flow_finest_scale": 1, "flow_preset": "medium"}),
+    "no-final-ba": ("the defaults without the final robust bundle adjustment (the previous defaults)",
+                    {"final_ba": False}),
+    "fb-0.7": ("flow forward-backward limit 0.7 px (default 1.0)", {"flow_fb_max_px": 0.7}),
+    "fb-0.5": ("flow forward-backward limit 0.5 px", {"flow_fb_max_px": 0.5}),
+    "fb-0.3": ("flow forward-backward limit 0.3 px", {"flow_fb_max_px": 0.3}),
+    "final-2px": ("final BA keeping observations up to 2 px", {"final_max_error_px": 2.0}),
+    "flow-lk11": ("flow end points refined by Lucas-Kanade (11 px window)", {"flow_refine_lk_px": 11}),
+    "refine-intrinsics": ("focal length and principal point refined in bundle adjustment", {"refine_intrinsics": True}),
+    "tri-2deg": ("smallest triangulation angle 2 deg (was 1)", {"min_tri_angle_deg": 2.0}),
 }
 
 
@@ -77,6 +88,7 @@ def bench_clip(clip: str, variants: list[str], work: Path) -> list[dict]:
                     mask=data / "undistorted_mask.bmp")
     frames_s = time.perf_counter() - t
     reference = load_reference_folder(data)
+    reference_poses = load_reference_poses(data)
     rows = []
     for v in variants:
         desc, kw = VARIANTS[v]
@@ -96,6 +108,9 @@ def bench_clip(clip: str, variants: list[str], work: Path) -> list[dict]:
             cams = json.loads((out / "cameras.json").read_text(encoding="utf-8"))
             centres = {im["name"]: np.array(im["center"]) for im in cams["images"]}
             ce = centre_error(centres, reference)
+            # the reference is another SfM: how well do its poses explain our observations?
+            cons = reference_pose_consistency(out / "model", reference_poses)
+            worse = {str(k): v for k, v in cons.get("per_frame", {}).items() if v[1] > v[0] + 0.15}
             row.update({
                 "registered_largest": s["registered"],
                 "registered_in_fragments": s.get("registered_in_fragments", s["registered"]),
@@ -107,6 +122,10 @@ def bench_clip(clip: str, variants: list[str], work: Path) -> list[dict]:
                 "centre_median_pct": round(ce.get("median_pct", float("nan")), 2),
                 "centre_max_pct": round(ce.get("max_pct", float("nan")), 2),
                 "timings": {k: round(x, 1) for k, x in s.get("timings", {}).items()},
+                "final_ba": s.get("final_ba"),
+                "consistency_ours_median_px": round(cons.get("ours_median_px", float("nan")), 3),
+                "consistency_reference_median_px": round(cons.get("reference_median_px", float("nan")), 3),
+                "reference_worse_frames": worse,
             })
         print(json.dumps(row), flush=True)
         rows.append(row)
@@ -126,31 +145,47 @@ def meta() -> dict:
             "load_average_1min": os.getloadavg()[0], "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 
-def markdown(rows: list[dict], info: dict, command: str) -> str:
-    lines = [
-        "# SfM on real sinus frames, per matching choice",
-        "",
-        f"Command: `{command}`",
-        "",
-        f"Commit {info['commit'][:10]}, pycolmap {info['pycolmap']}, OpenCV {info['opencv']}, {info['cpus']} CPUs "
-        f"(shared machine, 1-min load average {info['load_average_1min']:.1f} at the end: times are indicative, "
-        "compare rows of one run only).",
+def markdown(rows: list[dict], info: dict, command: str, runs: list[dict] | None = None) -> str:
+    runs = runs or [{"clips": sorted({r["clip"] for r in rows}), "command": command, "meta": info}]
+    lines = ["# SfM on real sinus frames, per matching choice", ""]
+    for run in runs:
+        m = run["meta"]
+        lines += [
+            f"{', '.join(run['clips'])}: `{run['command']}`, commit {m['commit'][:10]}, pycolmap {m['pycolmap']}, "
+            f"OpenCV {m['opencv']}, {m['cpus']} CPUs (shared machine, 1-min load average "
+            f"{m['load_average_1min']:.1f} at the end, {m['date_utc']}).",
+            "",
+        ]
+    lines += [
+        "Times are indicative on the shared machine: compare rows of one run only.",
         "",
         "Frames stage with its defaults (640x360 keyframes); `registered` = frames in the largest model; "
         "`fragments` = frames in all kept models; centre error = camera centres vs the original authors' "
-        "`motion.yaml` after a similarity fit, as % of its path length.",
+        "`motion.yaml` after a similarity fit, as % of its path length. `reproj px` is the model's mean "
+        "reprojection error (with the final BA: after its 1 px filter, so lower by construction). "
+        "`med px ours / ref`: our observations' median reprojection error (median over frames) with our "
+        "poses and with the reference poses put in their place (similarity-fitted; 3-D points "
+        "re-optimised, intrinsics fixed): the reference is another SfM, not ground truth, and where its "
+        "poses explain our images worse it is the reference that is off there.",
         "",
         "| clip | variant | keyframes | registered | fragments | models | points | track len | reproj px | "
-        "centre rms % | median % | max % | sfm s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "centre rms % | median % | max % | med px ours / ref | sfm s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['clip']} | {r['variant']} | {r['keyframes']} | {r.get('registered_largest', '-')} | "
             f"{r.get('registered_in_fragments', '-')} | {r.get('model_sizes', '-')} | {r.get('points', '-')} | "
             f"{r.get('mean_track_length', '-')} | {r.get('reprojection_px', '-')} | {r.get('centre_rms_pct', '-')} | "
-            f"{r.get('centre_median_pct', '-')} | {r.get('centre_max_pct', '-')} | {r['sfm_s']} |"
+            f"{r.get('centre_median_pct', '-')} | {r.get('centre_max_pct', '-')} | "
+            f"{r.get('consistency_ours_median_px', '-')} / {r.get('consistency_reference_median_px', '-')} | {r['sfm_s']} |"
         )
+    lines += ["", "Frames where the reference poses explain our observations worse by more than 0.15 px "
+              "(median px, ours / reference), `default` rows:", ""]
+    for r in rows:
+        if r["variant"] == "default" and "reference_worse_frames" in r:
+            frames = ", ".join(f"{k} ({a:.2f} / {b:.2f})" for k, (a, b) in r["reference_worse_frames"].items())
+            lines.append(f"- {r['clip']}: {frames or 'none'}")
     lines += ["", "Variants:", ""]
     seen = set()
     for r in rows:
@@ -166,6 +201,8 @@ def main() -> int:
     ap.add_argument("--clips", nargs="+", default=["sinus-seq381-part1", "sinus-seq35"])
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     ap.add_argument("--work", type=Path, default=None, help="keep the run folders here (default: a temp folder)")
+    ap.add_argument("--merge", action="store_true",
+                    help="keep the rows of the other clips already in <out>.json (one invocation per clip)")
     args = ap.parse_args()
     missing = [c for c in args.clips if not (DATA / c).is_dir()]
     if missing:
@@ -183,9 +220,16 @@ def main() -> int:
     info = meta()
     command = "OMP_NUM_THREADS=2 nice -n 10 .venv/bin/python scripts/bench_real_sfm.py " + " ".join(sys.argv[1:])
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    Path(f"{args.out}.json").write_text(json.dumps({"meta": info, "command": command, "rows": rows}, indent=1) + "\n",
-                                        encoding="utf-8")
-    Path(f"{args.out}.md").write_text(markdown(rows, info, command), encoding="utf-8")
+    runs = [{"clips": args.clips, "command": command, "meta": info}]
+    old_path = Path(f"{args.out}.json")
+    if args.merge and old_path.is_file():
+        old = json.loads(old_path.read_text(encoding="utf-8"))
+        kept = [r for r in old.get("rows", []) if r["clip"] not in args.clips]
+        runs = [r for r in old.get("runs", []) if not set(r["clips"]) <= set(args.clips)] + runs
+        rows = kept + rows
+    Path(f"{args.out}.json").write_text(json.dumps({"meta": info, "command": command, "runs": runs, "rows": rows},
+                                                   indent=1) + "\n", encoding="utf-8")
+    Path(f"{args.out}.md").write_text(markdown(rows, info, command, runs), encoding="utf-8")
     print(json.dumps({"meta": info}))
     return 0
 

@@ -50,7 +50,19 @@ class SfmConfig:
     """Match flow tracks between keyframes up to this many steps apart."""
 
     flow_fb_max_px: float = 1.0
-    """Largest forward-backward flow error of a tracked point (px); larger ones end the track."""
+    """Largest forward-backward flow error of a tracked point (px); larger ones end the track.
+    Tighter limits give more exact flow observations but fewer, and are not the default: with the
+    final BA, sinus-seq381-part1 at 0.7 / 0.5 px: centre rms 1.10 / 1.06 % of the path (1.0:
+    1.17 %), 0.4 and 0.3 px split it (59 of 64 in the largest model); the realistic phantom
+    (40 frames, seeds 0 / 1) at 0.5 px 0.51 / 1.11 mm, at 0.7 px 0.36 / 0.76 mm, at 1.0 px
+    0.45 / 0.46 mm."""
+
+    flow_overlap_fb_px: float = 1.0
+    """Forward-backward error (px) under which a flow point counts as consistent for the checks
+    of whether two keyframes overlap (``flow_min_agreeing``, ``flow_min_survival``, tuned at
+    1.0), so that a tighter ``flow_fb_max_px`` drops inexact observations without ending every
+    track of a pair (sinus-seq381-part1 at ``flow_fb_max_px`` 0.4: fewer than 10 % of the points
+    of 2603 -> 2606 within 0.4 px, which cut the pair when the checks counted those)."""
 
     flow_min_eig: float = 1e-4
     """Smallest minimum eigenvalue of the 5x5 structure tensor of a seeded flow keypoint (OpenCV
@@ -103,6 +115,22 @@ class SfmConfig:
 
     abs_pose_min_num_inliers: int = 20
     """Fewest 2D-3D inliers to register a new image."""
+
+    final_ba: bool = True
+    """After mapping, refine every kept model once more: drop the observations that reproject
+    farther than ``final_max_error_px``, then a global bundle adjustment with a Cauchy loss of
+    scale ``final_loss_scale_px`` (COLMAP's own last global BA uses a squared loss on
+    observations up to 4 px). Camera centres vs the original authors' SfM of the real sinus clips
+    (``scripts/bench_real_sfm.py``): sinus-seq381-part1 1.24 -> 1.17 % of the path, sinus-seq35
+    0.89 -> 0.76 %; vs the truth of the 40-frame realistic phantom (seeds 0 / 1) 0.53 / 0.57 ->
+    0.45 / 0.46 mm, textured phantom 0.023 / 0.018 -> 0.019 / 0.011 mm."""
+
+    final_max_error_px: float = 1.0
+    """``final_ba``: largest reprojection error (px of the keyframes) of an observation kept for
+    the final bundle adjustment; a point left with fewer than two observations is dropped."""
+
+    final_loss_scale_px: float = 1.0
+    """``final_ba``: scale of the Cauchy loss (px): residuals above it count less than squared."""
 
     refine_intrinsics: bool = False
     """Refine focal length and principal point in bundle adjustment (self-calibration drifts

@@ -9,7 +9,8 @@ span many frames (per-pair keypoints would give two-view tracks, which do not he
    of each ``grid_px`` cell inside the mask;
 2. every point of frame ``i`` is moved into frame ``i+1`` by DIS optical flow (OpenCV), and kept
    only where the backward flow brings it back within ``fb_max_px`` (forward-backward check)
-   and both ends lie in the masks; survivors become keypoints of frame ``i+1`` with the same
+   and both ends lie in the masks (the checks of whether two frames overlap at all count the
+   points consistent within ``overlap_fb_px``); survivors become keypoints of frame ``i+1`` with the same
    track id, at their sub-pixel position;
 3. grid cells of frame ``i+1`` left empty are seeded anew; a tracked point that falls into a cell
    already taken by an older track is dropped (tracks converge where the view recedes).
@@ -160,6 +161,7 @@ def track(
     min_agreeing: float = 0.72,
     min_survival: float = 0.1,
     ncc_radius: int = 5,
+    overlap_fb_px: float = 1.0,
 ) -> FlowTracks:
     """Track grid corners through consecutive frames (see the module docstring).
 
@@ -168,6 +170,9 @@ def track(
         masks: (H, W) bool valid-pixel masks, one per frame.
         grid_px: cell size of the keypoint grid (px); at most one keypoint per cell.
         fb_max_px: largest forward-backward error of an accepted point (px).
+        overlap_fb_px: forward-backward error (px) under which a point counts as consistent for
+            the overlap checks of a pair (``min_agreeing``, ``min_survival``), whatever
+            ``fb_max_px``.
         min_eig: smallest minimum eigenvalue of the 5x5 structure tensor of a seeded point
             (OpenCV's normalised units; texture-less pixels are not seeded).
         preset: DIS preset.
@@ -205,7 +210,10 @@ def track(
             q, back = q.reshape(-1, 2), back.reshape(-1, 2)
             st = (st1.ravel() > 0) & (st2.ravel() > 0)
         err = np.linalg.norm(back - pts, axis=1)
-        ok = st & (err < fb_max_px) & _inside(masks[i + 1], q) & np.all(np.isfinite(q), 1)
+        # the overlap checks (patch agreement, survival) count the points that are consistent
+        # within overlap_fb_px, the threshold they were tuned with; a tighter fb_max_px then only
+        # drops less exact observations and cannot by itself end every track of a pair
+        ok = st & (err < max(fb_max_px, overlap_fb_px)) & _inside(masks[i + 1], q) & np.all(np.isfinite(q), 1)
         if ok.any():
             idx = np.nonzero(ok)[0]
             ncc = patch_ncc(a, pts[idx], b, q[idx], ncc_radius)
@@ -216,6 +224,7 @@ def track(
         if len(ok) and ok.mean() < min_survival:
             ok[:] = False
         out.survived.append(float(ok.mean()) if len(ok) else 0.0)
+        ok &= err < fb_max_px
         out.fb_error_px.append(float(np.median(err[ok])) if ok.any() else float("nan"))
         q, qid = q[ok], ids[ok]
         # one point per cell: older tracks (smaller id) win, so long tracks live on

@@ -52,11 +52,111 @@ def load_motion_yaml(path: Path, frame_ids: list[int]) -> dict[int, np.ndarray]:
     return out
 
 
+def load_motion_yaml_poses(path: Path, frame_ids: list[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """``(R_world_from_cam, centre)`` of every pose of a ``motion.yaml`` (see :func:`load_motion_yaml`)."""
+    text = Path(path).read_text(encoding="utf-8")
+    blocks = re.findall(
+        r"position:\s*x:\s*" + _NUM + r"\s*y:\s*" + _NUM + r"\s*z:\s*" + _NUM
+        + r"\s*orientation:\s*x:\s*" + _NUM + r"\s*y:\s*" + _NUM + r"\s*z:\s*" + _NUM + r"\s*w:\s*" + _NUM,
+        text,
+    )
+    if len(blocks) != len(frame_ids):
+        raise InputError(f"{path}: {len(blocks)} poses but {len(frame_ids)} frame numbers")
+    return {int(f): (quat_xyzw_to_R(np.array([float(v) for v in b[3:]])), np.array([float(v) for v in b[:3]]))
+            for f, b in zip(frame_ids, blocks)}
+
+
+def _frame_number(name: str) -> int:
+    return int(re.sub(r"\D", "", Path(name).stem) or -1)
+
+
+def _points_only_ba(rec, pycolmap) -> None:
+    """Re-optimise the 3-D points of ``rec`` with its poses and intrinsics fixed (Cauchy loss, 1 px)."""
+    config = pycolmap.BundleAdjustmentConfig()
+    for i in rec.reg_image_ids():
+        config.add_image(i)
+    for f in rec.reg_frame_ids():
+        config.set_constant_rig_from_world_pose(f)
+    for c in rec.cameras:
+        config.set_constant_cam_intrinsics(c)
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = opts.refine_principal_point = opts.refine_extra_params = False
+    opts.print_summary = False
+    opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
+
+
+def _median_error_per_image(rec) -> dict[int, float]:
+    out = {}
+    for i in rec.reg_image_ids():
+        im = rec.image(i)
+        cam = rec.cameras[im.camera_id]
+        obs = [(p.xy, rec.points3D[p.point3D_id].xyz) for p in im.points2D if p.has_point3D()]
+        if not obs:
+            continue
+        xy = np.array([o[0] for o in obs])
+        proj = np.asarray(cam.img_from_cam(im.cam_from_world() * np.array([o[1] for o in obs])))
+        err = np.linalg.norm(proj - xy, axis=1)
+        out[_frame_number(im.name)] = float(np.median(np.where(np.isfinite(err), err, 1e3)))
+    return out
+
+
+def reference_pose_consistency(model_dir: Path, poses: dict[int, tuple[np.ndarray, np.ndarray]]) -> dict:
+    """How well the reference poses explain OUR image observations, beside our own poses.
+
+    The reference (another SfM) is not ground truth. This puts its poses, similarity-fitted, in
+    place of ours in our model, re-optimises only the 3-D points (intrinsics fixed) and measures
+    the reprojection error of our observations; the same points-only optimisation on our poses
+    gives the comparison. Frames where the reference's error is clearly larger are frames
+    where its poses disagree with the image evidence (independently of which features: SIFT and
+    flow observations both show it on sinus-seq381-part1).
+
+    Returns ``ours_median_px``, ``reference_median_px`` (over all observations' per-image
+    medians), ``per_frame`` {frame: (ours, reference) median px}.
+    """
+    import pycolmap
+
+    from pipeline.geometry import umeyama
+
+    rec = pycolmap.Reconstruction(str(model_dir))
+    ids = {_frame_number(rec.image(i).name): i for i in rec.reg_image_ids()}
+    keys = sorted(k for k in ids if k in poses)
+    if len(keys) < 3:
+        return {"n": len(keys)}
+    C = np.array([rec.image(ids[k]).projection_center() for k in keys])
+    T = umeyama(C, np.array([poses[k][1] for k in keys]))
+    s = float(np.cbrt(np.linalg.det(T[:3, :3])))
+    rec.transform(pycolmap.Sim3d(s, pycolmap.Rotation3d(T[:3, :3] / s), T[:3, 3]))
+    ours = pycolmap.Reconstruction(rec)
+    _points_only_ba(ours, pycolmap)
+    for k in keys:
+        R_world_from_cam, centre = poses[k]
+        R = R_world_from_cam.T
+        img = rec.image(ids[k])
+        rec.frame(img.frame_id).set_cam_from_world(img.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ centre))
+    _points_only_ba(rec, pycolmap)
+    a, b = _median_error_per_image(ours), _median_error_per_image(rec)
+    common = [k for k in keys if k in a and k in b]
+    return {
+        "n": len(common),
+        "ours_median_px": float(np.median([a[k] for k in common])),
+        "reference_median_px": float(np.median([b[k] for k in common])),
+        "per_frame": {k: (round(a[k], 3), round(b[k], 3)) for k in common},
+    }
+
+
 def load_reference_folder(folder: Path) -> dict[int, np.ndarray]:
     """Centres of ``folder/motion.yaml`` with the frame numbers of ``visible_view_indexes``."""
     folder = Path(folder)
     ids = [int(s) for s in (folder / "visible_view_indexes").read_text(encoding="utf-8").split()]
     return load_motion_yaml(folder / "motion.yaml", ids)
+
+
+def load_reference_poses(folder: Path) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """``(R_world_from_cam, centre)`` of ``folder/motion.yaml`` keyed by frame number."""
+    folder = Path(folder)
+    ids = [int(s) for s in (folder / "visible_view_indexes").read_text(encoding="utf-8").split()]
+    return load_motion_yaml_poses(folder / "motion.yaml", ids)
 
 
 def centre_error(centres: dict[str, np.ndarray], reference: dict[int, np.ndarray]) -> dict:

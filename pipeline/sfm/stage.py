@@ -15,7 +15,9 @@ Matching (``SfmConfig.matcher``):
 The calibrated PINHOLE camera of the frames stage is shared by all images (``CameraMode.SINGLE``,
 prior focal length set) and kept fixed in bundle adjustment by default (self-calibration drifts
 on forward motion in a tube). The mapper is tuned for that motion: a small initial triangulation
-angle and a large allowed forward component of the initial baseline.
+angle and a large allowed forward component of the initial baseline. Each kept model is then
+refined once more (``final_ba``): observations above ``final_max_error_px`` dropped, a global
+bundle adjustment under a Cauchy loss (:func:`refine_model`).
 
 COLMAP may return several models where the track breaks. Every model of at least
 ``min_fragment_frames`` images is kept as a *fragment*: ``fragments/<k>/`` holds its ``model/``,
@@ -123,6 +125,53 @@ def mapping_options(cfg: SfmConfig, pycolmap):
     t.random_seed = cfg.random_seed
     opts.triangulation = t
     return opts
+
+
+def refine_model(rec, cfg: SfmConfig, pycolmap) -> dict:
+    """Final robust refinement of one model in place; returns what it changed.
+
+    COLMAP's mapper ends with a global bundle adjustment under a squared loss that keeps every
+    observation up to 4 px (``filter_max_reproj_error``). On real mucosa a few flow and SIFT
+    observations that are off by 1-4 px (specular highlights that slide over the tissue, flow
+    along weak gradients) then pull the poses. Here observations above ``final_max_error_px``
+    are dropped, the model is bundle adjusted again under a Cauchy loss (residuals above
+    ``final_loss_scale_px`` count less than squared), and observations that still reproject
+    above the limit are dropped (the poses stay). Intrinsics stay fixed unless
+    ``refine_intrinsics``; the gauge is fixed by two cameras, as in COLMAP's global BA.
+    """
+    before = {"observations": int(rec.compute_num_observations()), "points": int(rec.num_points3D()),
+              "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error())}
+    om = pycolmap.ObservationManager(rec)
+    dropped = om.filter_points3D_with_large_reprojection_error(cfg.final_max_error_px, set(rec.point3D_ids()))
+    config = pycolmap.BundleAdjustmentConfig()
+    for i in rec.reg_image_ids():
+        config.add_image(i)
+    if not cfg.refine_intrinsics:
+        for c in rec.cameras:
+            config.set_constant_cam_intrinsics(c)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = cfg.refine_intrinsics
+    opts.refine_principal_point = cfg.refine_intrinsics
+    opts.refine_extra_params = False
+    opts.print_summary = False
+    opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    opts.ceres.loss_function_scale = cfg.final_loss_scale_px
+    sol = opts.ceres.solver_options
+    sol.max_num_iterations = 100
+    # one thread sums in a fixed order: the same frames give the same poses (sfm.deterministic)
+    sol.num_threads = 1 if cfg.deterministic else cfg.num_threads
+    opts.ceres.solver_options = sol
+    summary = pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
+    dropped += om.filter_points3D_with_large_reprojection_error(cfg.final_max_error_px, set(rec.point3D_ids()))
+    return {
+        "before": before,
+        "observations_dropped": int(dropped),
+        "observations": int(rec.compute_num_observations()),
+        "points": int(rec.num_points3D()),
+        "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
+        "converged": str(summary.termination_type).endswith("CONVERGENCE"),
+    }
 
 
 def pose_matrix(rigid) -> np.ndarray:
@@ -375,7 +424,7 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
                                    finest_scale=None if cfg.flow_finest_scale < 0 else cfg.flow_finest_scale,
                                    refine_lk_px=cfg.flow_refine_lk_px, min_ncc=cfg.flow_min_ncc,
                                    min_agreeing=cfg.flow_min_agreeing,
-                                   min_survival=cfg.flow_min_survival)
+                                   min_survival=cfg.flow_min_survival, overlap_fb_px=cfg.flow_overlap_fb_px)
         del grays, masks
         db = pycolmap.Database.open(db_path)
         try:
@@ -442,6 +491,15 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
     order = sorted(models, key=lambda k: (-models[k].num_reg_images(), -models[k].num_points3D(),
                                           min(models[k].image(i).name for i in models[k].reg_image_ids())))
     kept = [k for k in order if models[k].num_reg_images() >= cfg.min_fragment_frames] or order[:1]
+    refined: dict[int, dict] = {}
+    if cfg.final_ba:
+        t = time.perf_counter()
+        for k in kept:
+            refined[k] = refine_model(models[k], cfg, pycolmap)
+        timings["final_ba_s"] = time.perf_counter() - t
+        log.info("sfm: final robust bundle adjustment of %d model(s): %d of %d observations above %.1f px dropped",
+                 len(kept), sum(r["observations_dropped"] for r in refined.values()),
+                 sum(r["before"]["observations"] for r in refined.values()), cfg.final_max_error_px)
     rec = models[kept[0]]
     member: dict[str, int] = {}
     for f, k in enumerate(kept):
@@ -490,6 +548,7 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
             "points": m.num_points3D(),
             "mean_reprojection_error_px": float(m.compute_mean_reprojection_error()),
             "mean_track_length": float(m.compute_mean_track_length()),
+            "final_ba": refined.get(k),
         })
     extra = sorted(models[k].num_reg_images() for k in order if k not in kept)
     if extra:
@@ -510,6 +569,7 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
         "num_points3D": rec.num_points3D(),
         "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
         "mean_track_length": float(rec.compute_mean_track_length()),
+        "final_ba": refined.get(kept[0]),
         "num_features": sum(keypoints.values()),
         "num_verified_pairs_tried": len(pairs),
         "num_matched_pairs": good_pairs,

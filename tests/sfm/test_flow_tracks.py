@@ -85,3 +85,24 @@ def test_a_cut_ends_the_tracks_and_masked_pixels_get_no_keypoints():
     flat = [np.full((h, w), 128, np.uint8)] * 2
     tr = track(flat, [np.ones((h, w), bool)] * 2)
     assert len(tr.keypoints[0]) == 0 and len(tr.matches(0, 1)) == 0
+
+
+def test_a_tight_forward_backward_limit_drops_observations_not_the_overlap_of_a_pair():
+    """``fb_max_px`` picks exact observations; whether two frames overlap is judged at ``overlap_fb_px``."""
+    frames, _ = _sequence(3)
+    rng = np.random.default_rng(0)  # sensor noise spreads the forward-backward errors
+    frames = [np.clip(f.astype(np.float32) + rng.normal(0, 6, f.shape), 0, 255).astype(np.uint8) for f in frames]
+    h, w = frames[0].shape
+    masks = [np.ones((h, w), bool) for _ in frames]
+    loose = track(frames, masks, grid_px=8, fb_max_px=1.0)
+    tight = track(frames, masks, grid_px=8, fb_max_px=0.1, min_survival=0.75)
+    # the overlap of pair (0, 1) is the same (measured 0.86 of the points within 1 px) ...
+    assert tight.survived[0] == loose.survived[0] > 0.8
+    # ... but only the more exact points go on (measured 317 of 398 matches)
+    n_loose, n_tight = len(loose.matches(0, 1)), len(tight.matches(0, 1))
+    assert 0.5 * n_loose < n_tight < n_loose
+    assert tight.fb_error_px[0] < loose.fb_error_px[0]
+    # judged at the tight limit itself (the behaviour before overlap_fb_px), 0.67 of the points
+    # survive: below min_survival, so every track of the pair would end
+    cut = track(frames, masks, grid_px=8, fb_max_px=0.1, min_survival=0.75, overlap_fb_px=0.1)
+    assert len(cut.matches(0, 1)) == 0

@@ -37,4 +37,6 @@ def test_real_clip_that_sift_splits_holds_together_in_one_model(tmp_path):
     cams = json.loads(res.cameras_path.read_text(encoding="utf-8"))
     err = centre_error({im["name"]: np.array(im["center"]) for im in cams["images"]}, load_reference_folder(data))
     assert err["n"] == res.registered
-    assert err["rms_pct"] < 1.5, err  # measured 1.24 % of the path length (the target 1 % is not reached)
+    # measured 1.17 % of the path length with the final robust BA (1.24 without; the target 1 % is
+    # not reached: the reference itself disagrees with the images where the error is largest, see docs/sfm.md)
+    assert err["rms_pct"] < 1.25, err

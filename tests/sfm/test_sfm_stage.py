@@ -60,6 +60,34 @@ def test_sfm_on_phantom_recovers_the_path_with_fixed_intrinsics(phantom_frames):
     assert json.loads(res.summary_path.read_text(encoding="utf-8"))["num_inlier_matches"] > 1000
 
 
+def test_the_final_robust_bundle_adjustment_keeps_observations_within_its_limit(phantom_frames, tmp_path):
+    import pycolmap
+
+    from pipeline.dense.evaluate import centre_alignment
+    from pipeline.phantom import load_ground_truth
+
+    root = phantom_frames
+    gt = load_ground_truth(root / "ph")
+    res = sfm(SfmConfig(final_max_error_px=0.5), frames_dir=root / "frames", out_dir=tmp_path / "sfm")
+    fb = json.loads(res.summary_path.read_text(encoding="utf-8"))["final_ba"]
+    assert fb["converged"] and fb["observations_dropped"] > 0 and fb["observations"] < fb["before"]["observations"]
+    rec = pycolmap.Reconstruction(str(res.model_dir))
+    worst = 0.0
+    for i in rec.reg_image_ids():
+        im = rec.image(i)
+        obs = [(p.xy, rec.points3D[p.point3D_id].xyz) for p in im.points2D if p.has_point3D()]
+        proj = np.asarray(rec.cameras[im.camera_id].img_from_cam(im.cam_from_world() * np.array([o[1] for o in obs])))
+        worst = max(worst, float(np.linalg.norm(proj - np.array([o[0] for o in obs]), axis=1).max()))
+    assert worst <= 0.5 + 1e-6  # every observation left reprojects within the limit
+    off = sfm(SfmConfig(final_ba=False), frames_dir=root / "frames", out_dir=tmp_path / "sfm_off")
+    assert json.loads(off.summary_path.read_text(encoding="utf-8"))["final_ba"] is None
+    # the refinement does not cost accuracy on the phantom (measured on 40-frame phantoms, 320x256,
+    # seeds 0 / 1: textured 0.023 / 0.018 -> 0.019 / 0.011 mm, realistic 0.53 / 0.57 -> 0.45 / 0.46 mm)
+    _, rms_on, _ = centre_alignment(tmp_path / "sfm", gt)
+    _, rms_off, _ = centre_alignment(tmp_path / "sfm_off", gt)
+    assert rms_on <= 1.1 * rms_off, (rms_on, rms_off)
+
+
 def _smooth_frames(out, n, start=0):
     h, w = 128, 160
     yy, xx = np.mgrid[:h, :w]
