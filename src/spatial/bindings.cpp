@@ -104,7 +104,7 @@ std::unique_ptr<spatial::Index> build_points(const std::string& kind, Points poi
 }
 
 nb::tuple query(const spatial::Index& index, Points points, std::optional<Ids> hints,
-                double max_distance, int threads) {
+                double max_distance, int threads, bool pool) {
   const size_t n = points.shape(0);
   if (!(max_distance >= 0.0)) throw std::invalid_argument("max_distance must be >= 0");
   check_finite(points.data(), n * 3, "query points");
@@ -129,6 +129,7 @@ nb::tuple query(const spatial::Index& index, Points points, std::optional<Ids> h
   {
     nb::gil_scoped_release release;
     index.query(points.data(), static_cast<int64_t>(n), h, max_distance, threads,
+                pool ? spatial::Threading::pool : spatial::Threading::spawn,
                 spatial::QueryOut{pts, dist, ids, bary});
   }
   return nb::make_tuple(a_pts, a_dist, a_ids, a_bary);
@@ -141,9 +142,12 @@ NB_MODULE(_core, m) {
 
   nb::class_<spatial::Index>(m, "Index", "A built closest-point search structure.")
       .def("query", &query, "points"_a, "hints"_a = nb::none(), "max_distance"_a = INFINITY,
-           "threads"_a = 0,
+           "threads"_a = 0, "pool"_a = true,
            "Closest things to `points` (N,3) float64 C-contiguous.\n\n"
            "hints: (N,) int64 original indices (-1: none) whose distance seeds the bound.\n"
+           "threads: 0 for all cores. pool: helpers from the module's persistent thread pool; "
+           "False starts new threads for this call (the behaviour before the pool, kept as a "
+           "benchmark peer; the results are identical).\n"
            "Returns (points (N,3), distances (N,), ids (N,) int64, barycentric (N,3)); "
            "misses (beyond max_distance) give inf / -1 / NaN.")
       .def_prop_ro("size", &spatial::Index::size, "Number of things (faces or points).")
@@ -159,5 +163,8 @@ NB_MODULE(_core, m) {
         "min_diag"_a = 0.0, "threads"_a = 0,
         "Build a strategy over a point cloud (N,3) float64. The points are copied.");
   m.def("default_threads", &spatial::default_threads, "Number of hardware threads.");
+  m.def("pool_workers", &spatial::pool_workers,
+        "Worker threads the persistent pool holds now (0 before the first threaded call; it "
+        "grows to what concurrent calls ask for, at most 256, and never shrinks).");
   m.def("build_info", []() { return std::string("endorecon spatial core, C++17"); });
 }

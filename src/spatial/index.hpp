@@ -1,8 +1,8 @@
 // The five search strategies of the seed over one interface:
 //   LinearSearch (per-thing bounding-box filter), BoundingSphereSearch (per-thing enclosing
 //   spheres), Octree, KDTree and CovarianceTree (principal-direction tree) of bounded things.
-// Every strategy answers the same batched query (threaded, optional hinted start, optional
-// maximum distance); see Index::query.
+// Every strategy answers the same batched query (threaded through the shared pool of
+// parallel.hpp, optional hinted start, optional maximum distance); see Index::query.
 #pragma once
 
 #include <algorithm>
@@ -13,7 +13,6 @@
 #include <numeric>
 #include <stdexcept>
 #include <string>
-#include <thread>
 #include <vector>
 
 #include "geometry.hpp"
@@ -45,9 +44,10 @@ struct Stats {
 class Index {
  public:
   virtual ~Index() = default;
-  // points: n * 3; hints: n original indices (-1: none) or nullptr.
+  // points: n * 3; hints: n original indices (-1: none) or nullptr; threads: 0 for all cores;
+  // how: the shared thread pool, or new threads for this call (the benchmark's peer).
   virtual void query(const double* points, int64_t n, const int64_t* hints, double max_distance,
-                     int threads, QueryOut out) const = 0;
+                     int threads, Threading how, QueryOut out) const = 0;
   virtual int64_t size() const = 0;
   virtual size_t nbytes() const = 0;
   virtual Stats stats() const = 0;
@@ -116,7 +116,7 @@ template <class Derived, class Things>
 class IndexImpl : public Index {
  public:
   void query(const double* points, int64_t n, const int64_t* hints, double max_distance,
-             int threads, QueryOut out) const override {
+             int threads, Threading how, QueryOut out) const override {
     const Derived& self = static_cast<const Derived&>(*this);
     const Things& th = self.things_;
     const double max_d2 = max_distance * max_distance;
@@ -173,7 +173,7 @@ class IndexImpl : public Index {
           out.ids[i] = -1;
         }
       }
-    });
+    }, how);
   }
   int64_t size() const override { return static_cast<const Derived&>(*this).things_.size(); }
 };
@@ -550,6 +550,30 @@ class Octree : public IndexImpl<Octree<Things>, Things> {
 // ---------------------------------------------------------------------------------------------
 // Binary trees built top-down; the first levels are built in parallel into separate node
 // arrays that are spliced afterwards (children of a node stay adjacent).
+
+// Builds the two children of a node, whose slots out[child], out[child + 1] exist: the left
+// subtree by left(out, child) on this thread, the right one by right(array, 0) into a separate
+// array, possibly on a pool worker, then spliced in (right[0] -> out[child + 1],
+// right[k >= 1] -> out[base + k - 1], base the end of the left subtree's nodes). The nodes
+// and their order are those of a serial build of the left subtree followed by the right one.
+// Returns the larger of the two subtrees' depths.
+template <class Node, class Left, class Right>
+int build_children_in_parallel(std::vector<Node>& out, int32_t child, Left&& left,
+                               Right&& right) {
+  std::vector<Node> right_nodes(1);
+  int dl = 0, dr = 0;
+  fork_join([&]() { dl = left(out, child); }, [&]() { dr = right(right_nodes, 0); });
+  const int32_t base = static_cast<int32_t>(out.size());
+  out.resize(out.size() + right_nodes.size() - 1);
+  auto remap = [&](int32_t k) { return k == 0 ? child + 1 : base + k - 1; };
+  for (size_t k = 0; k < right_nodes.size(); ++k) {
+    Node nd = right_nodes[k];
+    if (nd.child >= 0) nd.child = remap(nd.child);
+    out[remap(static_cast<int32_t>(k))] = nd;
+  }
+  return std::max(dl, dr);
+}
+
 template <class Node, class Splitter>
 struct BinaryBuilder {
   const BuildInput& in;
@@ -573,21 +597,14 @@ struct BinaryBuilder {
     out.resize(out.size() + 2);
     out[idx].child = child;
     if (par_levels > 0 && hi - lo > 20000) {
-      std::vector<Node> right(1);
-      int dr = 0;
-      std::thread t([&]() { dr = build(right, 0, mid, hi, depth + 1, par_levels - 1); });
-      const int dl = build(out, child, lo, mid, depth + 1, par_levels - 1);
-      t.join();
-      // splice: right[0] -> out[child + 1], right[k >= 1] -> out[base + k - 1]
-      const int32_t base = static_cast<int32_t>(out.size());
-      out.resize(out.size() + right.size() - 1);
-      auto remap = [&](int32_t k) { return k == 0 ? child + 1 : base + k - 1; };
-      for (size_t k = 0; k < right.size(); ++k) {
-        Node nd = right[k];
-        if (nd.child >= 0) nd.child = remap(nd.child);
-        out[remap(static_cast<int32_t>(k))] = nd;
-      }
-      return std::max(dl, dr);
+      return build_children_in_parallel(
+          out, child,
+          [&](std::vector<Node>& o, int32_t i) {
+            return build(o, i, lo, mid, depth + 1, par_levels - 1);
+          },
+          [&](std::vector<Node>& o, int32_t i) {
+            return build(o, i, mid, hi, depth + 1, par_levels - 1);
+          });
     }
     const int dl = build(out, child, lo, mid, depth + 1, par_levels);
     const int dr = build(out, child + 1, mid, hi, depth + 1, par_levels);
@@ -831,9 +848,8 @@ class CovarianceTree : public IndexImpl<CovarianceTree<Things>, Things> {
     return lo + mid;
   }
 
-  // Builds things [lo, hi) (moments m) into out[idx]; the first `par_levels` levels run their
-  // right subtree on a second thread into a separate array, spliced afterwards. Returns the
-  // depth of the subtree.
+  // Builds things [lo, hi) (moments m) into out[idx]; the first `par_levels` levels build their
+  // two subtrees in parallel (build_children_in_parallel). Returns the depth of the subtree.
   int build(std::vector<ObbNode>& out, int32_t idx, int64_t lo, int64_t hi, int depth,
             int par_levels, const double* m) {
     ObbNode node;
@@ -854,20 +870,14 @@ class CovarianceTree : public IndexImpl<CovarianceTree<Things>, Things> {
     out.resize(out.size() + 2);
     out[idx].child = child;
     if (par_levels > 0 && hi - lo > 20000) {
-      std::vector<ObbNode> right(1);
-      int dr = 0;
-      std::thread t([&]() { dr = build(right, 0, mid, hi, depth + 1, par_levels - 1, mpos); });
-      const int dl = build(out, child, lo, mid, depth + 1, par_levels - 1, mneg);
-      t.join();
-      const int32_t base = static_cast<int32_t>(out.size());
-      out.resize(out.size() + right.size() - 1);
-      auto remap = [&](int32_t k) { return k == 0 ? child + 1 : base + k - 1; };
-      for (size_t k = 0; k < right.size(); ++k) {
-        ObbNode nd = right[k];
-        if (nd.child >= 0) nd.child = remap(nd.child);
-        out[remap(static_cast<int32_t>(k))] = nd;
-      }
-      return std::max(dl, dr);
+      return build_children_in_parallel(
+          out, child,
+          [&](std::vector<ObbNode>& o, int32_t i) {
+            return build(o, i, lo, mid, depth + 1, par_levels - 1, mneg);
+          },
+          [&](std::vector<ObbNode>& o, int32_t i) {
+            return build(o, i, mid, hi, depth + 1, par_levels - 1, mpos);
+          });
     }
     const int dl = build(out, child, lo, mid, depth + 1, par_levels, mneg);
     const int dr = build(out, child + 1, mid, hi, depth + 1, par_levels, mpos);
