@@ -55,7 +55,7 @@ def main() -> int:
 
     from pipeline._o3d import o3d
     from pipeline.register import solvers as sv
-    from pipeline.register import synthetic as syn
+    from tests.fixtures import registration as syn  # test data, not in the package
     from pipeline.register.api import register_points
     from pipeline.register.config import RegisterConfig
     from pipeline.register.matching import Target

@@ -23,7 +23,7 @@ def case(tmp_path_factory) -> tuple[Path, Path]:
     from pipeline.geometry import apply
     from pipeline.phantom.anatomy import make_airway
     from pipeline.phantom.config import AirwayConfig
-    from pipeline.register import synthetic as syn
+    from tests.fixtures import registration as syn
 
     d = tmp_path_factory.mktemp("determinism")
     airway = make_airway(AirwayConfig(bifurcation=True, target_triangles=30_000), 0)

@@ -132,7 +132,7 @@ def test_real_airway_patches():
     import tempfile
     from pathlib import Path
 
-    from pipeline.register.synthetic import centreline_of_tube
+    from tests.fixtures.registration import centreline_of_tube
 
     with tempfile.TemporaryDirectory() as d:
         res = run(CtConfig(units="cm"), source=[base / f"{n}.stl.gz" for n in ("pharynx", "larynx", "trachea")], out_dir=Path(d))

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from pipeline.register import solvers as sv
-from pipeline.register import synthetic as syn
 from pipeline.register.matching import Target
 from pipeline.register.tree import build_tree
+from tests.fixtures import registration as syn
 
 
 @dataclass
