@@ -48,10 +48,10 @@ def _config(case: dict):
 
 def run_case(name: str, out: Path) -> dict:
     from pipeline import phantom
-    from pipeline.geometry import umeyama
+    from pipeline.geometry import apply, umeyama
     from pipeline.orchestrate import Inputs, run_pipeline
     from pipeline.phantom import load_ground_truth
-    from pipeline.report.stage import apply_similarity, load_cameras
+    from pipeline.report.stage import load_cameras
 
     case = CASES[name]
     cfg = _config(case)
@@ -81,7 +81,7 @@ def run_case(name: str, out: Path) -> dict:
     for e in reg.get("fragments") or []:
         C, names = load_cameras(run / "sfm" / e["path"] / "cameras.json")
         Q = np.array([true[n] for n in names])
-        err = np.linalg.norm(apply_similarity(np.asarray(e["T_ct_from_cloud"]), C) - Q, axis=1)
+        err = np.linalg.norm(apply(np.asarray(e["T_ct_from_cloud"]), C) - Q, axis=1)
         true_scale = float(np.cbrt(np.linalg.det(umeyama(C, Q, with_scale=True)[:3, :3])))
         row = next((r for r in metrics.get("fragments") or [] if r["id"] == e["id"]), {})
         frags.append({

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError
+from pipeline.geometry import apply
 from pipeline.io.mesh import check_units, mesh_suffix, read_surface
 from pipeline.io_utils import atomic_path, read_json, require_file, write_json, write_text
 from pipeline.log import get_logger
@@ -113,11 +114,6 @@ def load_cameras(path: Path) -> tuple[np.ndarray, list[str]]:
         centres.append(c)
         names.append(str(im.get("name", i)))
     return np.asarray(centres, np.float64).reshape(-1, 3), names
-
-
-def apply_similarity(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """``T[:3, :3] @ p + T[:3, 3]`` for each row of ``points``."""
-    return np.asarray(points, np.float64) @ T[:3, :3].T + T[:3, 3]
 
 
 def _rotate_normals(T: np.ndarray, normals: np.ndarray | None) -> np.ndarray | None:
@@ -307,7 +303,7 @@ def _ct_fragments(cfg, reg: dict, reg_dir: Path | None, run_dirs, V, F, N, tree,
             cams = None
             sfm = getattr(run_dirs, "sfm", None)
             if sfm is not None and (Path(sfm) / e["path"] / "cameras.json").is_file():
-                cams = apply_similarity(T, load_cameras(Path(sfm) / e["path"] / "cameras.json")[0])
+                cams = apply(T, load_cameras(Path(sfm) / e["path"] / "cameras.json")[0])
         dm = distance_metrics(signed, cfg.inlier_threshold_mm)
         row["cloud_to_ct"] = {k: dm[k] for k in ("median_mm", "rms_mm", "p95_mm", "inlier_fraction")}
         all_pts.append(pts)
@@ -367,7 +363,7 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
         N = ct.normals
     maxd = float(cfg.max_distance_mm)
 
-    pts = apply_similarity(T, cloud_data.vertices)
+    pts = apply(T, cloud_data.vertices)
     cloud_normals = _rotate_normals(T, cloud_data.normals)
     from pipeline.spatial import CovarianceTree
 
@@ -404,7 +400,7 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
     surf_pts = surf_signed = None
     sm = None
     if surf_data is not None:
-        surf_pts = apply_similarity(T, surf_data.vertices)
+        surf_pts = apply(T, surf_data.vertices)
         surf_signed, _, _ = signed_distances(surf_pts, V, F, N, tree=tree)
         sm = distance_metrics(surf_signed, cfg.inlier_threshold_mm)
         sscalars = dict(surf_data.scalars)
@@ -446,7 +442,7 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
     )
     hist_csv = _write_histogram_csv(out_dir / "histogram.csv", "signed_distance_mm", hist)
 
-    path_ct = apply_similarity(T, centres) if len(centres) else centres
+    path_ct = apply(T, centres) if len(centres) else centres
     frag = _ct_fragments(cfg, reg, reg_dir, run_dirs, V, F, N, tree, areas, pts, signed, path_ct) if reg else None
     metrics = {
         "mode": "ct",
@@ -592,9 +588,9 @@ def _run_reconstruction_only(cfg, out_dir, cloud_data: PlyData, surf_data, centr
 
     T = reg["T_ct_from_cloud"] if reg is not None else np.eye(4)
     units = "mm" if reg is not None else "SfM units"
-    pts = apply_similarity(T, cloud_data.vertices)
-    path_pts = apply_similarity(T, centres) if len(centres) else centres
-    surf_pts = apply_similarity(T, surf_data.vertices) if surf_data is not None else None
+    pts = apply(T, cloud_data.vertices)
+    path_pts = apply(T, centres) if len(centres) else centres
+    surf_pts = apply(T, surf_data.vertices) if surf_data is not None else None
     q, qname = _cloud_colour_quantity(cloud_data, pts, path_pts)
     lo, hi = float(np.percentile(q, 1)), float(np.percentile(q, 99))
     if not hi > lo:

@@ -86,9 +86,9 @@ def test_sfm_splits_and_dense_reconstructs_every_fragment(split_run):
 
 def test_each_fragment_registered_on_its_own_and_judged_against_truth(split_run):
     from pipeline.phantom import load_ground_truth
-    from pipeline.geometry import umeyama
+    from pipeline.geometry import apply, umeyama
     from pipeline.report.ply import read_ply
-    from pipeline.report.stage import apply_similarity, load_cameras
+    from pipeline.report.stage import load_cameras
 
     ph, run = split_run
     reg = _read(run / "register" / "register.json")
@@ -100,7 +100,7 @@ def test_each_fragment_registered_on_its_own_and_judged_against_truth(split_run)
     for e in entries:
         assert e["status"] in ("registered", "failed")
         C, names = load_cameras(run / "sfm" / e["path"] / "cameras.json")
-        err = np.linalg.norm(apply_similarity(np.asarray(e["T_ct_from_cloud"]), C) - [true[n] for n in names], axis=1)
+        err = np.linalg.norm(apply(np.asarray(e["T_ct_from_cloud"]), C) - [true[n] for n in names], axis=1)
         if e["success"]:
             ok.append(e["id"])
             # a fragment that says it registered is where the truth says, at its own scale (that of

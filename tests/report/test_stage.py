@@ -13,9 +13,9 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from pipeline.errors import InputError
+from pipeline.geometry import apply
 from pipeline.report import ReportConfig, run
 from pipeline.report.ply import read_ply, write_ply
-from pipeline.report.stage import apply_similarity
 from tests.report.conftest import build_scene
 from tests.report.test_files import read_legacy_vtk
 
@@ -95,7 +95,7 @@ def test_metrics_json_values(scene, report_ct):
     assert m["coverage_percent"] == pytest.approx(100 * w[cov_ref <= cfg.coverage_threshold_mm].sum() / w.sum())
     # camera path length in CT mm = 20 x its length in SfM units
     c = np.array([im["center"] for im in json.loads(scene.cameras.read_text(encoding="utf-8"))["images"]])
-    ref = float(np.linalg.norm(np.diff(apply_similarity(scene.T, c), axis=0), axis=1).sum())
+    ref = float(np.linalg.norm(np.diff(apply(scene.T, c), axis=0), axis=1).sum())
     assert m["reconstruction"]["camera_path_length_mm"] == pytest.approx(ref)
 
 
