@@ -316,6 +316,14 @@ sfm:
   # track of a pair (sinus-seq381-part1 at ``flow_fb_max_px`` 0.4: fewer than 10 % of the points
   # of 2603 -> 2606 within 0.4 px, which cut the pair when the checks counted those).
   flow_overlap_fb_px: 1.0
+  # End a flow track after this many keyframes and seed a new one (0 = no limit): each flow
+  # step adds its error, so a long track drifts off its 3-D point (flow observations of tracks of
+  # 20+ frames reproject at 0.65 px, of 3-4 frames at 0.44 px on sinus-seq381-part1). Not on by
+  # default: measured with the final BA, 4 / 6 / 10 frames give sinus-seq381-part1 1.00 / 0.99 /
+  # 1.03 % of the path (no limit 1.17 %) but sinus-seq35 0.75 / 0.80 / 0.88 % (0.76 %), and the
+  # realistic phantom (40 frames, seeds 0 / 1 / 2) 0.42 / 0.65 / 1.51 mm at 4 and
+  # 0.39 / 0.65 / 1.97 mm at 6 (no limit 0.45 / 0.46 / 1.79 mm).
+  flow_max_track_frames: 0
   # Smallest minimum eigenvalue of the 5x5 structure tensor of a seeded flow keypoint (OpenCV
   # ``cornerMinEigenVal`` units); flat pixels are not seeded.
   flow_min_eig: 0.0001
@@ -359,8 +367,9 @@ sfm:
   # scale ``final_loss_scale_px`` (COLMAP's own last global BA uses a squared loss on
   # observations up to 4 px). Camera centres vs the original authors' SfM of the real sinus clips
   # (``scripts/bench_real_sfm.py``): sinus-seq381-part1 1.24 -> 1.17 % of the path, sinus-seq35
-  # 0.89 -> 0.76 %; vs the truth of the 40-frame realistic phantom (seeds 0 / 1) 0.53 / 0.57 ->
-  # 0.45 / 0.46 mm, textured phantom 0.023 / 0.018 -> 0.019 / 0.011 mm.
+  # 0.89 -> 0.76 %; vs the truth of the 40-frame realistic phantom (seeds 0 / 1 / 2) 0.53 / 0.57
+  # / 1.87 -> 0.45 / 0.46 / 1.79 mm, textured phantom (seeds 0 / 1) 0.023 / 0.018 -> 0.019 /
+  # 0.011 mm.
   final_ba: true
   # ``final_ba``: largest reprojection error (px of the keyframes) of an observation kept for
   # the final bundle adjustment; a point left with fewer than two observations is dropped.

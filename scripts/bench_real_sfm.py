@@ -63,6 +63,8 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "flow-lk11": ("flow end points refined by Lucas-Kanade (11 px window)", {"flow_refine_lk_px": 11}),
     "refine-intrinsics": ("focal length and principal point refined in bundle adjustment", {"refine_intrinsics": True}),
     "tri-2deg": ("smallest triangulation angle 2 deg (was 1)", {"min_tri_angle_deg": 2.0}),
+    "flow-track4": ("flow tracks end after 4 keyframes (flow error adds up along a track)", {"flow_max_track_frames": 4}),
+    "flow-track6": ("flow tracks end after 6 keyframes", {"flow_max_track_frames": 6}),
 }
 
 
@@ -151,7 +153,7 @@ def markdown(rows: list[dict], info: dict, command: str, runs: list[dict] | None
     for run in runs:
         m = run["meta"]
         lines += [
-            f"{', '.join(run['clips'])}: `{run['command']}`, commit {m['commit'][:10]}, pycolmap {m['pycolmap']}, "
+            f"{', '.join(run['clips'])} ({', '.join(run.get('variants', ['all variants']))}): `{run['command']}`, commit {m['commit'][:10]}, pycolmap {m['pycolmap']}, "
             f"OpenCV {m['opencv']}, {m['cpus']} CPUs (shared machine, 1-min load average "
             f"{m['load_average_1min']:.1f} at the end, {m['date_utc']}).",
             "",
@@ -202,7 +204,8 @@ def main() -> int:
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     ap.add_argument("--work", type=Path, default=None, help="keep the run folders here (default: a temp folder)")
     ap.add_argument("--merge", action="store_true",
-                    help="keep the rows of the other clips already in <out>.json (one invocation per clip)")
+                    help="keep the rows of other clips and variants already in <out>.json (rows of the same clip "
+                         "and variant are replaced)")
     args = ap.parse_args()
     missing = [c for c in args.clips if not (DATA / c).is_dir()]
     if missing:
@@ -220,13 +223,18 @@ def main() -> int:
     info = meta()
     command = "OMP_NUM_THREADS=2 nice -n 10 .venv/bin/python scripts/bench_real_sfm.py " + " ".join(sys.argv[1:])
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    runs = [{"clips": args.clips, "command": command, "meta": info}]
+    runs = [{"clips": args.clips, "variants": args.variants, "command": command, "meta": info}]
     old_path = Path(f"{args.out}.json")
     if args.merge and old_path.is_file():
         old = json.loads(old_path.read_text(encoding="utf-8"))
-        kept = [r for r in old.get("rows", []) if r["clip"] not in args.clips]
-        runs = [r for r in old.get("runs", []) if not set(r["clips"]) <= set(args.clips)] + runs
-        rows = kept + rows
+        new_keys = {(r["clip"], r["variant"]) for r in rows}
+        kept = [r for r in old.get("rows", []) if (r["clip"], r["variant"]) not in new_keys]
+        kept_keys = {(r["clip"], r["variant"]) for r in kept}
+        # an earlier run stays listed while some of its rows are kept
+        runs = [r for r in old.get("runs", [])
+                if any((c, v) in kept_keys for c in r["clips"] for v in r.get("variants", list(VARIANTS)))] + runs
+        order = {v: i for i, v in enumerate(VARIANTS)}
+        rows = sorted(kept + rows, key=lambda r: (r["clip"] != "sinus-seq381-part1", r["clip"], order.get(r["variant"], 99)))
     Path(f"{args.out}.json").write_text(json.dumps({"meta": info, "command": command, "runs": runs, "rows": rows},
                                                    indent=1) + "\n", encoding="utf-8")
     Path(f"{args.out}.md").write_text(markdown(rows, info, command, runs), encoding="utf-8")

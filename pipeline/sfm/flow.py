@@ -162,6 +162,7 @@ def track(
     min_survival: float = 0.1,
     ncc_radius: int = 5,
     overlap_fb_px: float = 1.0,
+    max_track_frames: int = 0,
 ) -> FlowTracks:
     """Track grid corners through consecutive frames (see the module docstring).
 
@@ -170,6 +171,8 @@ def track(
         masks: (H, W) bool valid-pixel masks, one per frame.
         grid_px: cell size of the keypoint grid (px); at most one keypoint per cell.
         fb_max_px: largest forward-backward error of an accepted point (px).
+        max_track_frames: when > 0, a track ends after this many frames (its cell is seeded
+            anew), which bounds how much flow error a track adds up.
         overlap_fb_px: forward-backward error (px) under which a point counts as consistent for
             the overlap checks of a pair (``min_agreeing``, ``min_survival``), whatever
             ``fb_max_px``.
@@ -193,6 +196,7 @@ def track(
     h, w = grays[0].shape
     pts, _ = grid_corners(np.ascontiguousarray(grays[0]), masks[0], grid_px, min_eig)
     ids = np.arange(len(pts), dtype=np.int64)
+    first_ids = [0]  # per frame, the first id of the tracks born there (ids grow with time)
     next_id = len(pts)
     out.keypoints.append(pts)
     out.track_ids.append(ids)
@@ -226,6 +230,9 @@ def track(
         out.survived.append(float(ok.mean()) if len(ok) else 0.0)
         ok &= err < fb_max_px
         out.fb_error_px.append(float(np.median(err[ok])) if ok.any() else float("nan"))
+        if max_track_frames > 0:  # end a track after max_track_frames frames (flow drift adds up)
+            born = np.searchsorted(np.asarray(first_ids), ids, side="right") - 1
+            ok &= (i + 1 - born) < max_track_frames
         q, qid = q[ok], ids[ok]
         # one point per cell: older tracks (smaller id) win, so long tracks live on
         order = np.argsort(qid, kind="stable")
@@ -238,6 +245,7 @@ def track(
         fresh = ~np.isin(new_cells, cells)
         new = new[fresh]
         new_ids = np.arange(next_id, next_id + len(new), dtype=np.int64)
+        first_ids.append(next_id)  # ids of tracks born in frame i + 1 start here
         next_id += len(new)
         pts = np.concatenate([q, new]).astype(np.float32)
         ids = np.concatenate([qid, new_ids])

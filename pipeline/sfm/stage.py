@@ -424,7 +424,8 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
                                    finest_scale=None if cfg.flow_finest_scale < 0 else cfg.flow_finest_scale,
                                    refine_lk_px=cfg.flow_refine_lk_px, min_ncc=cfg.flow_min_ncc,
                                    min_agreeing=cfg.flow_min_agreeing,
-                                   min_survival=cfg.flow_min_survival, overlap_fb_px=cfg.flow_overlap_fb_px)
+                                   min_survival=cfg.flow_min_survival, overlap_fb_px=cfg.flow_overlap_fb_px,
+                                   max_track_frames=cfg.flow_max_track_frames)
         del grays, masks
         db = pycolmap.Database.open(db_path)
         try:

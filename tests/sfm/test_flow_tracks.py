@@ -106,3 +106,17 @@ def test_a_tight_forward_backward_limit_drops_observations_not_the_overlap_of_a_
     # survive: below min_survival, so every track of the pair would end
     cut = track(frames, masks, grid_px=8, fb_max_px=0.1, min_survival=0.75, overlap_fb_px=0.1)
     assert len(cut.matches(0, 1)) == 0
+
+
+def test_tracks_end_after_max_track_frames():
+    frames, _ = _sequence(8)
+    h, w = frames[0].shape
+    masks = [np.ones((h, w), bool) for _ in frames]
+    free = track(frames, masks, grid_px=8, fb_max_px=0.5)
+    short = track(frames, masks, grid_px=8, fb_max_px=0.5, max_track_frames=3)
+    _, counts = np.unique(np.concatenate(short.track_ids), return_counts=True)
+    _, free_counts = np.unique(np.concatenate(free.track_ids), return_counts=True)
+    assert counts.max() == 3 and free_counts.max() == 8  # unbounded, tracks span all 8 frames
+    assert len(short.matches(0, 2)) > 100 and len(short.matches(0, 3)) == 0
+    # ended tracks leave their cells to new ones: the frames keep as many keypoints
+    assert min(len(k) for k in short.keypoints) >= 0.9 * min(len(k) for k in free.keypoints)
