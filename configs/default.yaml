@@ -664,6 +664,9 @@ register:
   # Allowance (CT mm) for smooth deformation the cloud cannot show (tissue motion, MVS bias),
   # added in quadrature to the cloud's own noise for the expected residual.
   assess_deformation_mm: 0.3
+  # Smallest RMS deformation (mm) the predicted error assumes, however well the residuals
+  # fit (below it the CT surface's own error and the noise estimate hide it).
+  assess_deformation_min_mm: 0.05
   # Inliers lie within this many expected residuals of the CT.
   assess_inlier_sigmas: 3.0
   # A result whose inlier RMS exceeds this multiple of the expected residual fails.
@@ -683,6 +686,13 @@ register:
   assess_polish_alternatives: 3
   # With camera centres: the refinement keeps the scale within this factor of its start's.
   refine_scale_range: 1.25
+  # Weakest directions of the fit probed for neighbouring minima after the refinement
+  # (a ring over in a tube, :mod:`pipeline.register.probe`; 0 = off).
+  probe_modes: 2
+  # Displacements (RMS over the points, CT mm) of the probe starts along each direction, both signs.
+  probe_steps_mm: [3.0, 6.0]
+  # Times a better neighbouring minimum may take over before the probing stops.
+  probe_max_moves: 2
   # Correlation length (mm) assumed for that smooth deformation (how many independent
   # patches of it a view averages).
   assess_deformation_correlation_mm: 10.0

@@ -147,6 +147,7 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-prior", action="store_true")
     p.add_argument("--bare", action="store_true", help="also run without camera centres")
+    p.add_argument("--no-auto", action="store_true", help="skip the automatic registration with cameras (e.g. a bare-only run)")
     p.add_argument("--no-peers", action="store_true")
     p.add_argument("--peer-views", type=int, default=None,
                    help="run the (slow) peers on the first N views of each target only (default: all)")
@@ -204,7 +205,8 @@ def main() -> int:
                 if not isinstance(out, np.ndarray):  # the verdict's terms, for its calibration
                     row[key].update(predicted_error_mm=out.predicted_error_mm, eig_ratio_found=out.eig_ratio, margin=out.margin)
 
-            run("auto", lambda: register_points(v.points, target.tree, V, F, cfg, target=target, cameras=v.cameras_cloud, space=space))
+            if not args.no_auto:
+                run("auto", lambda: register_points(v.points, target.tree, V, F, cfg, target=target, cameras=v.cameras_cloud, space=space))
             if not args.no_prior:
                 pr = Prior(_prior(v, rng), cfg.init_tolerance_mm, cfg.init_tolerance_deg, cfg.init_tolerance_scale)
                 run("prior", lambda: register_points(v.points, target.tree, V, F, cfg, target=target, cameras=v.cameras_cloud,
@@ -217,13 +219,16 @@ def main() -> int:
             rows.append(row)
             if args.json:  # written after every view: an interrupted run keeps what it measured
                 args.json.write_text(json.dumps({"partial": True, "rows": all_rows + rows}, indent=1), encoding="utf-8")
-            a = row["auto"]
-            print(f"{name} {i:3d} area {v.area_mm2:6.0f} eig {v.eig_ratio:.4f} obs {int(v.observable)} | auto err {a['err_mm']:7.2f} "
-                  f"succ {int(a['success'])} {a['time_s']:5.1f}s" + (f" | prior err {row['prior']['err_mm']:7.2f} succ "
-                  f"{int(row['prior']['success'])} {row['prior']['time_s']:4.1f}s" if "prior" in row else "")
-                  + (f" | fpfh {row['o3d_fpfh']['err_mm']:7.2f} icp {row['o3d_icp']['err_mm']:7.2f}" if "o3d_fpfh" in row else "")
-                  + ("" if a["success"] or not a["failure_reason"] else f" | {a['failure_reason'][:90]}"),
-                  flush=True)
+            parts = [f"{name} {i:3d} area {v.area_mm2:6.0f} eig {v.eig_ratio:.4f} obs {int(v.observable)}"]
+            for m in ("auto", "prior", "bare"):
+                if m in row:
+                    parts.append(f"{m} err {row[m]['err_mm']:7.2f} succ {int(row[m]['success'])} {row[m]['time_s']:5.1f}s")
+            if "o3d_fpfh" in row:
+                parts.append(f"fpfh {row['o3d_fpfh']['err_mm']:7.2f} icp {row['o3d_icp']['err_mm']:7.2f}")
+            first = next((row[m] for m in ("auto", "prior", "bare") if m in row), None)
+            if first is not None and not first["success"] and first["failure_reason"]:
+                parts.append(first["failure_reason"][:90])
+            print(" | ".join(parts), flush=True)
         methods = [m for m in ("auto", "prior", "bare", "o3d_fpfh", "o3d_icp") if any(m in r for r in rows)]
         results[name] = {"prep_s": t_prep, "views": len(rows), **{m: _bins(rows, m) for m in methods}}
         # where the time goes: median wall seconds per step (search scoring, rays, verify, refine, fine, assess)
@@ -234,7 +239,7 @@ def main() -> int:
         all_rows += rows
     # calibration: success rate (within 0.5 mm) per confidence bin of the flagged successes
     calib = {}
-    for m in ("auto", "prior"):
+    for m in ("auto", "prior", "bare"):
         xs = [r[m] for r in all_rows if m in r and r[m]["success"]]
         for lo, hi in ((0.0, 0.25), (0.25, 0.5), (0.5, 0.75), (0.75, 1.01)):
             b = [x for x in xs if lo <= x["confidence"] < hi]

@@ -20,6 +20,7 @@ from pipeline.register.config import RegisterConfig
 from pipeline.register.assess import assess_pose, cloud_noise, fit_terms
 from pipeline.register.freespace import FreeSpace
 from pipeline.register.icp import IcpOptions, fine_options, run_icp
+from pipeline.register.probe import ProbeResult, probe_weak_modes
 from pipeline.register.search import Prior, bare_search, camera_search
 
 log = get_logger(__name__)
@@ -105,7 +106,7 @@ class Registration:
 
 #: the verdict's checks that apply to a bare cloud (no free space without cameras; its margin
 #: and convergence come from the bare search and ICP above)
-_BARE_CLOUD_CHECKS = ("inliers", "rms", "median", "stationary", "observability")
+_BARE_CLOUD_CHECKS = ("inliers", "rms", "median", "stationary", "margin", "observability", "predicted_error")
 
 
 def landmark_transform(cloud_landmarks: np.ndarray, ct_landmarks: np.ndarray, with_scale: bool = True) -> np.ndarray:
@@ -331,6 +332,19 @@ def register_points(
     timings["fine_cpu"] = time.process_time() - c0
     timings["total"] = time.perf_counter() - t_start
 
+    # neighbouring minima along the weak directions: a better one takes over, the others
+    # are the verdict's alternatives
+    t0 = time.perf_counter()
+    P_v = P if len(P) <= 20000 else P[idx_f]
+    noise_v = cloud_noise(P_v)
+    probe = _probe(P_ref, fine.T, target, cfg, noise_v, threads=threads)
+    if probe.moves:
+        fine, fine_history, iterations, converged, reason, idx_f = _fine_then_full(
+            P, target, probe.T_ct_from_cloud, fine_options(cfg, probe.T_ct_from_cloud, threads), cfg, rng, hints_all=None)
+        history += fine_history
+    timings["probe"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t_start
+
     # assessment
     T = fine.T
     scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
@@ -352,7 +366,7 @@ def register_points(
     if margin < cfg.min_margin:
         failures.append(f"ambiguous: a distinct alternative fits within {margin:.0%} of the best")
     # checks of the honest verdict that a bare cloud allows (no free space without cameras)
-    verdict = assess_pose(P if len(P) <= 20000 else P[idx_f], T, target, cfg, threads=threads)
+    verdict = assess_pose(P_v, T, target, cfg, threads=threads, alternatives=probe.alternatives, noise_cloud=noise_v)
     failures += [msg for check, msg in verdict.failures if check in _BARE_CLOUD_CHECKS]
     success = not failures
     reg = Registration(
@@ -386,6 +400,19 @@ def _refine_options(cfg: RegisterConfig, threads: int | None) -> IcpOptions:
         with_scale=cfg.estimate_scale, threads=threads, rotation_tol_deg=cfg.rotation_tol_deg * 10,
         translation_tol=cfg.translation_tol * 10, stage="refine",
     )
+
+
+def _probe(P_ref: np.ndarray, T: np.ndarray, target: mt.Target, cfg: RegisterConfig, noise: float, *, space=None,
+           cameras=None, threads: int | None = None) -> ProbeResult:
+    """Neighbouring minima along the weak directions of the fit at ``T`` (:mod:`~.probe`)."""
+
+    def score(Tq):
+        f = fit_terms(P_ref, Tq, target, cfg, noise, space=space, cameras=cameras, threads=threads)
+        inl = f["inliers"]
+        return f["fit_score"], sv.apply(Tq, P_ref[inl]), target.face_normals[f["faces"][inl]]
+
+    return probe_weak_modes(P_ref, T, target, cfg, score,
+                            lambda Tq: run_icp(P_ref, target, Tq, fine_options(cfg, Tq, threads)).T)
 
 
 def refine_pose(P: np.ndarray, target: mt.Target, T_start: np.ndarray, cfg: RegisterConfig, *,
@@ -436,6 +463,12 @@ def _register_with_cameras(P, C, target, vertices, faces, cfg: RegisterConfig, *
     T, converged, reason, iterations, history, t_fine = refine_pose(P, target, best.T, cfg, threads=threads, rng=rng)
     timings.update(t_fine)
     t0 = time.perf_counter()
+    probe = _probe(P_ref, T, target, cfg, noise, space=space, cameras=C, threads=threads)
+    if probe.moves:  # the refinement sat in a neighbouring minimum: refine the better one
+        T, converged, reason, iterations, history2, _ = refine_pose(P, target, probe.T_ct_from_cloud, cfg, threads=threads, rng=rng)
+        history += history2
+    timings["probe"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     # the alternatives get the same polish as the best before the margin is taken: a start that
     # was stopped short of its basin's floor is no alternative, one that settles > assess_distinct_mm
     # away is one (and stays one: nothing later resets the margin)
@@ -451,7 +484,7 @@ def _register_with_cameras(P, C, target, vertices, faces, cfg: RegisterConfig, *
             alternatives.append(run_icp(P_ref, target, out.T, fine_options(cfg, out.T, threads)).T)
         else:  # unpolished: its fit can only improve, so it only makes the margin more cautious
             alternatives.append(out.T)
-    v = assess_pose(P_ref, T, target, cfg, space=space, cameras=C, alternatives=alternatives,
+    v = assess_pose(P_ref, T, target, cfg, space=space, cameras=C, alternatives=alternatives + probe.alternatives,
                     converged=converged, reason=reason, noise_cloud=noise, threads=threads)
     timings["assess"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start

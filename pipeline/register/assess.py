@@ -16,6 +16,10 @@
 * **Observability.** The smallest/largest eigenvalue of the normalised 7x7 point-to-plane
   information matrix of the inliers on their CT faces; below ``min_eig_ratio`` the view
   cannot fix the pose (e.g. it slides along a straight lumen) and the result is flagged.
+* **Predicted error.** The displacement that a smooth deformation could cause along the weakest
+  direction; the deformation assumed is what the residuals show beyond the cloud's noise
+  (:func:`deformation_estimate_mm`), between a floor and half the allowance. Above
+  ``assess_max_predicted_error_mm`` the result is flagged as weakly observable.
 """
 
 from __future__ import annotations
@@ -72,6 +76,27 @@ def predicted_error_mm(points_mm: np.ndarray, normals: np.ndarray, deformation_m
     lam = float(max(np.linalg.eigvalsh(J.T @ J / max(len(P), 1))[0], 1e-12))
     patches = max(1.0, np.pi * r * r / (correlation_mm * correlation_mm))
     return float(deformation_mm / np.sqrt(lam) / np.sqrt(patches))
+
+
+def deformation_estimate_mm(inliers_mm: np.ndarray, rms_mm: float, noise_mm: float, cfg) -> float:
+    """RMS smooth deformation (mm) the predictor assumes for a pose: what the inliers' residual
+    shows beyond the cloud's own noise, corrected for the part the 7 pose parameters absorb
+    (a random field of ``assess_deformation_correlation_mm`` over the view's independent patches),
+    kept within [``assess_deformation_min_mm``, ``assess_deformation_mm`` / 2].
+
+    A wrong pose shows its misfit as residual and gets the full allowance; a cloud that fits to
+    its noise cannot hide a deformation that would move the pose by much."""
+    hi = cfg.assess_deformation_mm / 2
+    lo = min(cfg.assess_deformation_min_mm, hi)
+    if len(inliers_mm) < 8 or not np.isfinite(rms_mm):
+        return hi
+    c = inliers_mm.mean(axis=0)
+    r = float(np.sqrt(np.mean(np.sum((inliers_mm - c) ** 2, axis=1))))
+    patches = max(1.0, np.pi * r * r / cfg.assess_deformation_correlation_mm ** 2)
+    if patches <= 8.0:  # the pose can absorb most of it: the residual says nothing
+        return hi
+    excess2 = max(rms_mm * rms_mm - noise_mm * noise_mm, 0.0) * patches / (patches - 7.0)
+    return float(np.clip(np.sqrt(excess2), lo, hi))
 
 
 def weakest_mode(vec: np.ndarray, axis_mm: np.ndarray | None = None) -> str:
@@ -135,7 +160,7 @@ def fit_terms(points: np.ndarray, T: np.ndarray, target, cfg, noise_cloud: float
     inl = dist <= thr
     rms = float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else np.inf
     median = float(np.median(dist[inl])) if inl.any() else np.inf
-    out = dict(dist=dist, inliers=inl, threshold_mm=thr, expected_rms_mm=expected, noise_mm=noise_mm, rms_mm=rms,
+    out = dict(dist=dist, faces=faces, inliers=inl, threshold_mm=thr, expected_rms_mm=expected, noise_mm=noise_mm, rms_mm=rms,
                median_mm=median,
                inlier_fraction=float(inl.mean()), visible_fraction=1.0, cameras_in_lumen=True, scale=s)
     if space is not None and cameras is not None and len(cameras) and inl.any():
@@ -162,7 +187,8 @@ def fit_terms(points: np.ndarray, T: np.ndarray, target, cfg, noise_cloud: float
     else:
         ratio, vec = 0.0, np.eye(7)[3]
     out["eig_ratio"], out["weakest"] = ratio, vec
-    out["predicted_error_mm"] = (predicted_error_mm(X[inl], target.face_normals[faces[inl]], cfg.assess_deformation_mm / 2,
+    out["deformation_mm"] = deformation_estimate_mm(X[inl], rms, noise_mm, cfg)
+    out["predicted_error_mm"] = (predicted_error_mm(X[inl], target.face_normals[faces[inl]], out["deformation_mm"],
                                                     cfg.assess_deformation_correlation_mm) if inl.sum() >= 7 else np.inf)
     c = X[inl].mean(axis=0) if inl.any() else X.mean(axis=0)
     rad = float(np.sqrt(np.mean(np.sum((X[inl] - c) ** 2, axis=1)))) if inl.sum() > 3 else 0.0
@@ -237,7 +263,8 @@ def assess_pose(points: np.ndarray, T: np.ndarray, target, cfg, *, space=None, c
     if f["eig_ratio"] < cfg.min_eig_ratio:
         fail("observability", f"unobservable: the view {weakest_mode(f['weakest'])} (information ratio {f['eig_ratio']:.2g} < {cfg.min_eig_ratio})")
     if not (f["predicted_error_mm"] <= cfg.assess_max_predicted_error_mm):
-        fail("predicted_error", f"weakly observable: the deformation allowance alone could move it by ~{f['predicted_error_mm']:.2g} mm "
+        fail("predicted_error", f"weakly observable: a smooth deformation of {f['deformation_mm']:.2g} mm RMS (what the residuals allow) "
+                                f"could move it by ~{f['predicted_error_mm']:.2g} mm "
                                 f"(> {cfg.assess_max_predicted_error_mm:g}); the view {weakest_mode(f['weakest'])}")
     success = not failures
     conf = 0.0

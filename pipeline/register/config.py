@@ -175,6 +175,10 @@ class RegisterConfig:
     """Allowance (CT mm) for smooth deformation the cloud cannot show (tissue motion, MVS bias),
     added in quadrature to the cloud's own noise for the expected residual."""
 
+    assess_deformation_min_mm: float = 0.05
+    """Smallest RMS deformation (mm) the predicted error assumes, however well the residuals
+    fit (below it the CT surface's own error and the noise estimate hide it)."""
+
     assess_inlier_sigmas: float = 3.0
     """Inliers lie within this many expected residuals of the CT."""
 
@@ -201,6 +205,16 @@ class RegisterConfig:
 
     refine_scale_range: float = 1.25
     """With camera centres: the refinement keeps the scale within this factor of its start's."""
+
+    probe_modes: int = 2
+    """Weakest directions of the fit probed for neighbouring minima after the refinement
+    (a ring over in a tube, :mod:`pipeline.register.probe`; 0 = off)."""
+
+    probe_steps_mm: list[float] = field(default_factory=lambda: [3.0, 6.0])
+    """Displacements (RMS over the points, CT mm) of the probe starts along each direction, both signs."""
+
+    probe_max_moves: int = 2
+    """Times a better neighbouring minimum may take over before the probing stops."""
 
     assess_deformation_correlation_mm: float = 10.0
     """Correlation length (mm) assumed for that smooth deformation (how many independent

@@ -1,0 +1,96 @@
+"""Oracle tests of probing the weak directions (pipeline.register.probe) and of the deformation
+the predicted error assumes, on ray-cast endoscope views (deformed, noisy, with outliers).
+
+The ringed procedural airway (phantom seed 2) has a chain of minima along the lumen, one ring
+(about 3.7 mm) apart: an ICP started 4 mm down the lumen settles one ring over with a fit as
+good as the truth's (the 0.3 mm deformation allows it). Nothing may call that a success.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.register import solvers as sv
+from pipeline.register.api import _probe, register_points
+from pipeline.register.assess import assess_pose, cloud_noise, deformation_estimate_mm, fit_terms
+from pipeline.register.config import RegisterConfig
+from pipeline.register.icp import fine_options, run_icp
+from pipeline.register.matching import Target
+from pipeline.register.probe import rms_displacement_mm, step_along, weak_directions
+from tests.fixtures.endoscope_views import ViewMaker, registration_errors_mm
+
+
+@pytest.fixture(scope="module")
+def ringed():
+    from pipeline.phantom.anatomy import make_airway
+    from pipeline.phantom.config import PhantomConfig
+
+    a = make_airway(PhantomConfig(seed=2).airway, 2)
+    V, F = a.vertices_mm, a.faces
+    target = Target.from_mesh(V, F)
+    # a 27 mm stretch down the lumen (10 stops 3 mm apart)
+    v = ViewMaker(V, F).make(np.random.default_rng(3), n_stops=10, max_points=8000)
+    return V, F, target, v
+
+
+def _slid(v, target, cfg, mm):
+    """ICP from the truth displaced ``mm`` along the weakest direction of the fit."""
+    P, T0 = v.points, v.T_ct_from_cloud
+    f = fit_terms(P, T0, target, cfg, cloud_noise(P))
+    inl = f["inliers"]
+    E, c, r = weak_directions(sv.apply(T0, P[inl]), target.face_normals[f["faces"][inl]], 1)
+    Ts = step_along(T0, E[:, 0], mm, c, r, P[:: max(1, len(P) // 256)])
+    return run_icp(P, target, Ts, fine_options(cfg, Ts, 2)).T
+
+
+def test_displacement_is_measured_in_millimetres():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(500, 3)) * 10
+    N = rng.normal(size=(500, 3))
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    E, c, r = weak_directions(X, N, 2)
+    for j in range(2):
+        for mm in (0.5, 3.0, 6.0):
+            T = step_along(np.eye(4), E[:, j], mm, c, r, X)
+            assert abs(rms_displacement_mm(T, np.eye(4), X) - mm) < 0.01 * mm
+
+
+def test_probe_finds_the_minimum_one_ring_over(ringed):
+    V, F, target, v = ringed
+    cfg = RegisterConfig(threads=2)
+    T_stuck = _slid(v, target, cfg, 4.0)
+    assert registration_errors_mm(T_stuck, v)[0] > 2.0  # the refinement alone stays a ring over
+    noise = cloud_noise(v.points)
+    pr = _probe(v.points, T_stuck, target, cfg, noise, threads=2)
+    errs = [registration_errors_mm(T, v)[0] for T in [pr.T_ct_from_cloud, *pr.alternatives]]
+    assert min(errs) < 0.5, errs
+    # with that alternative the verdict calls the stuck pose ambiguous
+    a = assess_pose(v.points, pr.T_ct_from_cloud, target, cfg, alternatives=pr.alternatives, noise_cloud=noise, threads=2)
+    if registration_errors_mm(pr.T_ct_from_cloud, v)[0] > 0.5:
+        assert not a.success and "ambiguous" in a.failure_reason
+
+
+def test_registration_of_the_ringed_view_is_no_false_success(ringed):
+    V, F, target, v = ringed
+    for kw in ({}, {"cameras": v.cameras_cloud}):
+        # a lighter camera search than the default (test time), the same algorithm
+        cfg = RegisterConfig(threads=2, search_positions=800, search_directions=80, search_rolls=12,
+                             search_keep=3000, search_climb=800)
+        reg = register_points(v.points, target.tree, V, F, cfg, target=target, **kw)
+        err = registration_errors_mm(reg.T_ct_from_cloud, v)[0]
+        assert not reg.success or err <= 0.5, (list(kw), err)
+
+
+def test_deformation_estimate_follows_the_residuals():
+    cfg = RegisterConfig()
+    rng = np.random.default_rng(1)
+    X = np.column_stack([rng.uniform(-30, 30, 4000), rng.uniform(-30, 30, 4000), np.zeros(4000)])  # 60 mm across
+    hi = cfg.assess_deformation_mm / 2
+    # residuals at the noise: the floor; far above it: half the allowance; in between: more residual, more deformation
+    assert deformation_estimate_mm(X, 0.1, 0.1, cfg) == pytest.approx(cfg.assess_deformation_min_mm)
+    assert deformation_estimate_mm(X, 1.0, 0.1, cfg) == pytest.approx(hi)
+    a, b = deformation_estimate_mm(X, 0.12, 0.1, cfg), deformation_estimate_mm(X, 0.15, 0.1, cfg)
+    assert cfg.assess_deformation_min_mm < a < b <= hi
+    # a view of few correlation patches: the pose absorbs a deformation, the residual says nothing
+    assert deformation_estimate_mm(X / 10, 0.1, 0.1, cfg) == pytest.approx(hi)
