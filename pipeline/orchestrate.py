@@ -110,7 +110,7 @@ def _register(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
         tol = read_json(prior)["tolerance"]
         rcfg = dataclasses.replace(rcfg, init_tolerance_mm=tol["translation_mm"], init_tolerance_deg=tol["rotation_deg"],
                                    init_tolerance_scale=tol["scale_ratio"])
-    frags, main_frames = _fragment_inputs(rf)
+    frags, main_frames = _fragment_inputs(rf, tracker=inp.tracker is not None)
     sfm_info = read_json(rf.stage_dir("sfm") / "sfm.json") if frags else {}
     keyframes = sorted({*sfm_info.get("dropped", {}), *((sfm_info.get("fragments") or [{}])[0].get("frames", []))})
     return register.run(
@@ -121,8 +121,9 @@ def _register(cfg: Config, inp: Inputs, rf: RunFolder, out: Path) -> Any:
     )
 
 
-def _fragment_inputs(rf: RunFolder):
-    """The further SfM fragments (k >= 1) the dense stage listed, with their clouds and cameras."""
+def _fragment_inputs(rf: RunFolder, tracker: bool = False):
+    """The further SfM fragments (k >= 1) the dense stage listed, with their clouds and cameras
+    (and, with a ``tracker``, the prior the tracker stage made for each fragment it fits)."""
     from pipeline.register.stage import FragmentInput
 
     dense = rf.stage_dir("dense")
@@ -133,9 +134,11 @@ def _fragment_inputs(rf: RunFolder):
             main_frames = int(f.get("frames", 0))
             continue
         ok = f.get("status") == "ok"
+        prior = rf.stage_dir("tracker") / "fragments" / str(f["id"]) / "prior.json"
         out.append(FragmentInput(int(f["id"]), dense / f["path"] / "cloud.ply" if ok else None,
                                  rf.stage_dir("sfm") / "fragments" / str(f["id"]) / "cameras.json",
-                                 int(f.get("frames", 0)), "" if ok else f"dense: {f.get('reason', 'failed')}"))
+                                 int(f.get("frames", 0)), "" if ok else f"dense: {f.get('reason', 'failed')}",
+                                 prior=prior if tracker and prior.is_file() else None))
     return out, main_frames
 
 

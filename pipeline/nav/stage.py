@@ -12,12 +12,17 @@ Writes into the stage folder ``tracker/``:
 - ``cameras_tracked.json``: per keyframe the tracked ``T_tracker_from_camera`` and its residuals;
 - ``T_tracker_from_cloud.json``: the similarity (scale included);
 - ``prior.json`` (when ``T_ct_from_tracker`` is given and the tracker is trusted):
-  ``T_ct_from_cloud = T_ct_from_tracker @ T_tracker_from_cloud`` and its tolerance.
+  ``T_ct_from_cloud = T_ct_from_tracker @ T_tracker_from_cloud`` and its tolerance;
+- ``fragments/<k>/`` for each further SfM fragment k >= 1 (``sfm.json["fragments"]``): the same
+  ``T_tracker_from_cloud.json``, ``cameras_tracked.json`` and ``prior.json``, fitted on that
+  fragment's own keyframes (each fragment has its own SfM frame and scale); its summary is in
+  ``tracker.json["fragments"]``. A fragment the tracker does not fit is listed with its problems
+  and gets no prior (its registration searches automatically).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +48,8 @@ class TrackerResult:
     scale_mm_per_unit: float
     rms_mm: float
     prior_path: Path | None
+    fragment_priors: dict[int, Path] = field(default_factory=dict)
+    """Prior of each further SfM fragment k >= 1 that the tracker fits (``fragments/<k>/prior.json``)."""
 
 
 def video_frame_rate(source: Path | None) -> float:
@@ -222,6 +229,89 @@ def _write_cameras_tracked(path: Path, names: list[str], src: np.ndarray, indice
     })
 
 
+def _fit_outputs(cfg: TrackerConfig, fit, names: list[str], src: np.ndarray, m, T_trk_cam: np.ndarray,
+                 T_ct_from_tracker: np.ndarray | None, out_dir: Path) -> tuple[dict, dict | None, Path | None]:
+    """Judge one fitted similarity and write its files into ``out_dir``.
+
+    Returns (the summary fields of the fit, from ``scale_mm_per_unit`` to ``T_tracker_from_cloud``;
+    the ``prior`` record, None without ``T_ct_from_tracker``; ``prior.json``, None when not made).
+    """
+    inlier_frac = float(fit.inliers.mean())
+    problems = _fit_problems(cfg, fit, inlier_frac)
+    trusted = not problems
+    s = decompose_similarity(fit.T_tracker_from_sfm)[0]
+    fields = {
+        "scale_mm_per_unit": s,
+        "scale_std_rel": fit.scale_std_rel,
+        "residual_rms_mm": fit.rms_mm,
+        "residual_max_mm": float(fit.position_residual_mm[fit.inliers].max()),
+        "rotation_residual_median_deg": fit.median_rotation_deg,
+        "inliers": int(fit.inliers.sum()),
+        "inlier_fraction": inlier_frac,
+        "outliers": [names[m.indices[i]] for i in np.flatnonzero(~fit.inliers)],
+        "trusted": trusted,
+        "problems": problems,
+        "T_tracker_from_cloud": fit.T_tracker_from_sfm,
+    }
+    write_json(out_dir / "T_tracker_from_cloud.json", {"T_tracker_from_cloud": fit.T_tracker_from_sfm, "scale_mm_per_unit": s,
+                                                       "trusted": trusted})
+    _write_cameras_tracked(out_dir / "cameras_tracked.json", names, src, m.indices, T_trk_cam, fit)
+    prior, prior_path = None, None
+    if T_ct_from_tracker is not None:
+        T_prior = T_ct_from_tracker @ fit.T_tracker_from_sfm
+        tol = prior_tolerance(cfg, fit.rms_mm, fit.median_rotation_deg, fit.scale_std_rel)
+        prior = {"T_ct_from_cloud": T_prior, "tolerance": tol, "used": bool(trusted and cfg.use_prior)}
+        if trusted and cfg.use_prior:
+            prior_path = write_json(out_dir / "prior.json", {"T_ct_from_cloud": T_prior, "tolerance": tol,
+                                                             "source": "T_ct_from_tracker @ T_tracker_from_cloud"})
+    return fields, prior, prior_path
+
+
+def fragment_dirs(sfm_dir: Path) -> list[tuple[int, Path]]:
+    """(id, folder) of the further SfM fragments k >= 1 that ``sfm.json`` lists with a ``cameras.json``."""
+    info = Path(sfm_dir) / "sfm.json"
+    listed = (read_json(info).get("fragments") or []) if info.is_file() else []
+    out = []
+    for f in listed:
+        if isinstance(f, dict) and int(f.get("id", 0)) >= 1 and (Path(sfm_dir) / str(f["path"]) / "cameras.json").is_file():
+            out.append((int(f["id"]), Path(sfm_dir) / str(f["path"])))
+    return out
+
+
+def _fit_fragment(cfg: TrackerConfig, trk, fid: int, fdir: Path, frames_dir: Path, fps: float, offset: float,
+                  T_sensor_from_camera: np.ndarray, T_ct_from_tracker: np.ndarray | None,
+                  out_dir: Path) -> tuple[dict, Path | None]:
+    """Fit fragment ``fid``'s own ``T_tracker_from_cloud`` (its keyframes, the clock offset of model 0)
+    with the trust checks of model 0; a fragment that cannot be fitted is reported, never raised."""
+    names, src, wfc_all = keyframe_cameras(frames_dir, fdir)
+    entry: dict = {"id": fid, "path": f"fragments/{fid}", "keyframes_registered": len(names)}
+    m = match_frames(trk, src, mode=cfg.match, frame_rate_hz=fps, time_offset_s=offset, max_gap_s=cfg.max_gap_s)
+    entry.update(keyframes_matched=int(len(m.indices)), unmatched={names[i]: why for i, why in m.unmatched.items()})
+    need = max(3, cfg.min_matched_fraction * len(names))
+    if len(m.indices) < need:
+        entry.update(trusted=False, problems=[f"{len(m.indices)} of {len(names)} keyframes matched a tracker pose "
+                                              f"(< 3 or tracker.min_matched_fraction {cfg.min_matched_fraction:g})"])
+        return entry, None
+    T_trk_cam = m.T_tracker_from_sensor @ T_sensor_from_camera
+    wfc = wfc_all[m.indices]
+    try:
+        fit = fit_tracker_similarity(wfc[:, :3, 3], wfc[:, :3, :3], T_trk_cam[:, :3, 3], T_trk_cam[:, :3, :3],
+                                     accuracy_mm=cfg.accuracy_mm, accuracy_deg=cfg.accuracy_deg, outlier_k=cfg.outlier_k)
+    except ValueError as exc:
+        entry.update(trusted=False, problems=[f"the similarity fit failed: {exc}"])
+        return entry, None
+    fields, prior, prior_path = _fit_outputs(cfg, fit, names, src, m, T_trk_cam, T_ct_from_tracker, out_dir)
+    entry.update(fields)
+    if prior is not None:
+        entry["prior"] = prior
+    if fields["trusted"]:
+        log.info("tracker: fragment %d: %d of %d keyframes matched, scale %.5g mm/unit, residual %.3f mm RMS%s", fid,
+                 len(m.indices), len(names), fields["scale_mm_per_unit"], fit.rms_mm, ", prior written" if prior_path else "")
+    else:
+        log.warning("tracker: fragment %d NOT trusted (%s); it registers without a prior", fid, "; ".join(fields["problems"]))
+    return entry, prior_path
+
+
 def run(
     cfg: TrackerConfig,
     *,
@@ -259,10 +349,8 @@ def run(
                                      accuracy_mm=cfg.accuracy_mm, accuracy_deg=cfg.accuracy_deg, outlier_k=cfg.outlier_k)
     except ValueError as exc:
         raise InputError(f"tracker file {trk.path}: {exc}") from exc
-    inlier_frac = float(fit.inliers.mean())
-    problems = _fit_problems(cfg, fit, inlier_frac)
-    trusted = not problems
-    s, R, t = decompose_similarity(fit.T_tracker_from_sfm)
+    fields, prior, prior_path = _fit_outputs(cfg, fit, names, src, m, T_trk_cam, T_ct_from_tracker, out_dir)
+    trusted, problems, s = fields["trusted"], fields["problems"], fields["scale_mm_per_unit"]
     summary = {
         "poses_file": str(trk.path),
         "hand_eye_file": str(hand_eye) if hand_eye else None,
@@ -276,34 +364,26 @@ def run(
         "keyframes_registered": len(names),
         "keyframes_matched": int(len(m.indices)),
         "unmatched": {names[i]: why for i, why in m.unmatched.items()},
-        "scale_mm_per_unit": s,
-        "scale_std_rel": fit.scale_std_rel,
-        "residual_rms_mm": fit.rms_mm,
-        "residual_max_mm": float(fit.position_residual_mm[fit.inliers].max()),
-        "rotation_residual_median_deg": fit.median_rotation_deg,
-        "inliers": int(fit.inliers.sum()),
-        "inlier_fraction": inlier_frac,
-        "outliers": [names[m.indices[i]] for i in np.flatnonzero(~fit.inliers)],
-        "trusted": trusted,
-        "problems": problems,
-        "T_tracker_from_cloud": fit.T_tracker_from_sfm,
+        **fields,
         "units": "mm; cloud = SfM frame",
     }
-    write_json(out_dir / "T_tracker_from_cloud.json", {"T_tracker_from_cloud": fit.T_tracker_from_sfm, "scale_mm_per_unit": s,
-                                                       "trusted": trusted})
-    _write_cameras_tracked(out_dir / "cameras_tracked.json", names, src, m.indices, T_trk_cam, fit)
-    prior_path = None
-    if T_ct_from_tracker is not None:
-        T_prior = T_ct_from_tracker @ fit.T_tracker_from_sfm
-        tol = prior_tolerance(cfg, fit.rms_mm, fit.median_rotation_deg, fit.scale_std_rel)
-        summary["prior"] = {"T_ct_from_cloud": T_prior, "tolerance": tol, "used": bool(trusted and cfg.use_prior)}
-        if trusted and cfg.use_prior:
-            prior_path = write_json(out_dir / "prior.json", {"T_ct_from_cloud": T_prior, "tolerance": tol,
-                                                             "source": "T_ct_from_tracker @ T_tracker_from_cloud"})
+    if prior is not None:
+        summary["prior"] = prior
+    # each further SfM fragment has its own frame and scale: its own fit, on its own keyframes
+    fragment_priors: dict[int, Path] = {}
+    frags = []
+    for fid, fdir in fragment_dirs(sfm_dir):
+        entry, fprior = _fit_fragment(cfg, trk, fid, fdir, frames_dir, fps, offset, T_sensor_from_camera, T_ct_from_tracker,
+                                      out_dir / "fragments" / str(fid))
+        frags.append(entry)
+        if fprior is not None:
+            fragment_priors[fid] = fprior
+    if frags:
+        summary["fragments"] = frags
     summary_path = write_json(out_dir / "tracker.json", summary)
     if trusted:
         log.info("tracker: %d of %d keyframes matched, scale %.5g mm/unit (+-%.2f %%), residual %.3f mm RMS, %.2f deg",
                  len(m.indices), len(names), s, 100 * fit.scale_std_rel, fit.rms_mm, fit.median_rotation_deg)
     else:
         log.warning("tracker NOT trusted (%s); its scale and prior are not used", "; ".join(problems))
-    return TrackerResult(summary_path, trusted, s, fit.rms_mm, prior_path)
+    return TrackerResult(summary_path, trusted, s, fit.rms_mm, prior_path, fragment_priors)

@@ -54,6 +54,9 @@ class FragmentInput:
     """Keyframes registered in the fragment."""
     reason: str = ""
     """Why there is no cloud (the dense stage's message), when ``cloud`` is None."""
+    prior: Path | None = None
+    """The tracker's prior of this fragment (``tracker/fragments/<k>/prior.json``: ``T_ct_from_cloud``
+    in the fragment's frame and its ``tolerance``); None: the automatic search."""
 
 
 def load_cloud(path: Path) -> np.ndarray:
@@ -240,6 +243,7 @@ def run(
     merged = None
     if fragments:
         main = _fragment_summary(0, ".", reg, len(P), 0 if C is None else len(C), main_frames)
+        main["init"] = init_kind
         frag_list, merged = register_fragments(cfg, fragments, V, F, tree, target, out_dir, main=(main, cloud, reg))
         data["fragments"] = frag_list
         if keyframes:
@@ -296,8 +300,10 @@ def register_fragments(cfg: RegisterConfig, fragments: list[FragmentInput], V, F
     ``fragment`` = the fragment's id). Returns (the fragment list, fragment 0 first; the merged
     cloud, None when no fragment registered).
 
-    The tracker prior, an initial transform and landmarks are in the main model's frame: they
-    apply to fragment 0 only.
+    An initial transform and landmarks are in the main model's frame: they apply to fragment 0
+    only. A fragment with its own tracker prior (``FragmentInput.prior``) starts from it within
+    its tolerance, as fragment 0 does from ``tracker/prior.json``; each entry's ``init`` says
+    which (``"tracker prior"`` or ``"automatic"``).
     """
     main_entry, main_cloud, main_reg = main
     entries = [main_entry]
@@ -317,12 +323,17 @@ def register_fragments(cfg: RegisterConfig, fragments: list[FragmentInput], V, F
             log.warning("register: fragment %d not registered: %s", f.id, exc)
             entries.append(_fragment_summary(f.id, path, None, 0, 0, f.frames, str(exc)))
             continue
-        log.info("register: fragment %d (%d frames, %d points)", f.id, f.frames, len(P))
-        reg, data, aligned, reg_path = _register_one(cfg, P, C, V, F, tree, target, None, fdir)
-        data.update(cloud=str(f.cloud), fragment=f.id, n_points=int(len(P)), init="automatic",
+        fcfg, T_init, init_kind = _fragment_prior(cfg, f)
+        log.info("register: fragment %d (%d frames, %d points, %s)", f.id, f.frames, len(P),
+                 "from its tracker prior" if T_init is not None else "automatic search")
+        reg, data, aligned, reg_path = _register_one(fcfg, P, C, V, F, tree, target, T_init, fdir)
+        data.update(cloud=str(f.cloud), fragment=f.id, n_points=int(len(P)), init=init_kind,
                     cameras=str(f.cameras) if C is not None else None, n_cameras=0 if C is None else int(len(C)))
+        if T_init is not None:
+            data["prior"] = str(f.prior)
         write_json(reg_path, data)
         entry = _fragment_summary(f.id, path, reg, len(P), 0 if C is None else len(C), f.frames)
+        entry["init"] = init_kind
         entries.append(entry)
         if reg.success:
             log.info("register: fragment %d registered: scale %.4g, RMS %.3g mm", f.id, reg.scale, reg.rms_mm)
@@ -333,6 +344,22 @@ def register_fragments(cfg: RegisterConfig, fragments: list[FragmentInput], V, F
     ok = [e["id"] for e in entries if e["success"]]
     log.info("register: %d of %d fragments registered (%s)", len(ok), len(entries), ", ".join(map(str, ok)) or "none")
     return entries, merged
+
+
+def _fragment_prior(cfg: RegisterConfig, f: FragmentInput) -> tuple[RegisterConfig, np.ndarray | None, str]:
+    """(the config with the prior's tolerance, its ``T_ct_from_cloud``, ``"tracker prior"``) for a
+    fragment with a tracker prior, else (``cfg``, None, ``"automatic"``): the tolerance replaces
+    ``init_tolerance_*`` as the orchestrator does for fragment 0."""
+    if f.prior is None or not Path(f.prior).is_file():
+        return cfg, None, "automatic"
+    import dataclasses
+
+    from pipeline.io_utils import read_json
+
+    tol = read_json(Path(f.prior))["tolerance"]
+    fcfg = dataclasses.replace(cfg, init_tolerance_mm=float(tol["translation_mm"]),
+                               init_tolerance_deg=float(tol["rotation_deg"]), init_tolerance_scale=float(tol["scale_ratio"]))
+    return fcfg, load_transform(Path(f.prior)), "tracker prior"
 
 
 def placement_checks(entries: list[dict], cameras: list[tuple[int, Path | None, object]], keyframes: list[str],
