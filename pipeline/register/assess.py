@@ -49,16 +49,23 @@ def cloud_noise(points: np.ndarray, k: int = 12, max_points: int = 3000, seed: i
     return float(np.sqrt(np.median(np.maximum(lam, 0.0)) * k / (k - 3)))
 
 
-def information_eig_ratio(points_mm: np.ndarray, normals: np.ndarray) -> tuple[float, np.ndarray]:
-    """(lambda_min / lambda_max, weakest eigenvector) of the 7x7 point-to-plane information
-    matrix: rotation, translation, scale about the centroid, coordinates in RMS radii."""
+def information_matrix(points_mm: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """(7x7 point-to-plane information matrix per point, centroid, RMS radius): parameters
+    rotation (rad), translation / radius and log-scale about the centroid, so that every
+    parameter moves the points by about its value times the RMS radius."""
     P = np.asarray(points_mm, float)
     n = np.asarray(normals, float)
     c = P.mean(axis=0)
     r = float(np.sqrt(np.mean(np.sum((P - c) ** 2, axis=1)))) or 1.0
     x = (P - c) / r
     J = np.hstack([np.cross(x, n), n, np.einsum("ij,ij->i", n, x)[:, None]])
-    w, E = np.linalg.eigh(J.T @ J / max(len(P), 1))
+    return J.T @ J / max(len(P), 1), c, r
+
+
+def information_eig_ratio(points_mm: np.ndarray, normals: np.ndarray) -> tuple[float, np.ndarray]:
+    """(lambda_min / lambda_max, weakest eigenvector) of the 7x7 point-to-plane information
+    matrix: rotation, translation, scale about the centroid, coordinates in RMS radii."""
+    w, E = np.linalg.eigh(information_matrix(points_mm, normals)[0])
     return float(max(w[0], 0.0) / max(w[-1], 1e-300)), E[:, 0]
 
 
@@ -67,13 +74,8 @@ def predicted_error_mm(points_mm: np.ndarray, normals: np.ndarray, deformation_m
     ``deformation_mm`` and correlation length ``correlation_mm`` causes along the weakest
     direction of the fit: deformation / sqrt(lambda_min) / sqrt(independent patches), with
     lambda_min the smallest eigenvalue of the per-point information matrix in mm units."""
-    P = np.asarray(points_mm, float)
-    n = np.asarray(normals, float)
-    c = P.mean(axis=0)
-    r = float(np.sqrt(np.mean(np.sum((P - c) ** 2, axis=1)))) or 1.0
-    x = (P - c) / r  # parameters in mm of displacement at the RMS radius
-    J = np.hstack([np.cross(x, n), n, np.einsum("ij,ij->i", n, x)[:, None]])
-    lam = float(max(np.linalg.eigvalsh(J.T @ J / max(len(P), 1))[0], 1e-12))
+    M, _, r = information_matrix(points_mm, normals)  # parameters in mm of displacement at the RMS radius
+    lam = float(max(np.linalg.eigvalsh(M)[0], 1e-12))
     patches = max(1.0, np.pi * r * r / (correlation_mm * correlation_mm))
     return float(deformation_mm / np.sqrt(lam) / np.sqrt(patches))
 

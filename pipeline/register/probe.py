@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.register import solvers as sv
+from pipeline.register.assess import information_matrix
 
 
 @dataclass
@@ -39,13 +40,8 @@ def weak_directions(points_mm: np.ndarray, normals: np.ndarray, k: int) -> tuple
     """(``k`` weakest eigenvectors as columns (7,k), centroid (3,), RMS radius) of the 7x7
     point-to-plane information matrix; parameters (rotation rad, translation / radius,
     log-scale) about the centroid, as :func:`pipeline.register.assess.information_eig_ratio`."""
-    P = np.asarray(points_mm, float)
-    n = np.asarray(normals, float)
-    c = P.mean(axis=0)
-    r = float(np.sqrt(np.mean(np.sum((P - c) ** 2, axis=1)))) or 1.0
-    x = (P - c) / r
-    J = np.hstack([np.cross(x, n), n, np.einsum("ij,ij->i", n, x)[:, None]])
-    _, E = np.linalg.eigh(J.T @ J / max(len(P), 1))
+    M, c, r = information_matrix(points_mm, normals)
+    _, E = np.linalg.eigh(M)
     return E[:, :k], c, r
 
 

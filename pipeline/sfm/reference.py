@@ -28,6 +28,19 @@ def quat_xyzw_to_R(q: np.ndarray) -> np.ndarray:
     ])
 
 
+def _pose_blocks(path: Path, frame_ids: list[int]) -> list[tuple[str, ...]]:
+    """The 7 numbers (position x y z, orientation x y z w) of each pose of a ``motion.yaml``."""
+    text = Path(path).read_text(encoding="utf-8")
+    blocks = re.findall(
+        r"position:\s*x:\s*" + _NUM + r"\s*y:\s*" + _NUM + r"\s*z:\s*" + _NUM
+        + r"\s*orientation:\s*x:\s*" + _NUM + r"\s*y:\s*" + _NUM + r"\s*z:\s*" + _NUM + r"\s*w:\s*" + _NUM,
+        text,
+    )
+    if len(blocks) != len(frame_ids):
+        raise InputError(f"{path}: {len(blocks)} poses but {len(frame_ids)} frame numbers")
+    return blocks
+
+
 def load_motion_yaml(path: Path, frame_ids: list[int]) -> dict[int, np.ndarray]:
     """Camera centres (world frame) of a ROS-style ``motion.yaml``, keyed by frame number.
 
@@ -38,14 +51,7 @@ def load_motion_yaml(path: Path, frame_ids: list[int]) -> dict[int, np.ndarray]:
     ``frame_id`` world pose; so ``position`` is taken as the camera centre. ``frame_ids`` gives
     the frame number of each pose in file order (``visible_view_indexes`` beside it).
     """
-    text = Path(path).read_text(encoding="utf-8")
-    blocks = re.findall(
-        r"position:\s*x:\s*" + _NUM + r"\s*y:\s*" + _NUM + r"\s*z:\s*" + _NUM
-        + r"\s*orientation:\s*x:\s*" + _NUM + r"\s*y:\s*" + _NUM + r"\s*z:\s*" + _NUM + r"\s*w:\s*" + _NUM,
-        text,
-    )
-    if len(blocks) != len(frame_ids):
-        raise InputError(f"{path}: {len(blocks)} poses but {len(frame_ids)} frame numbers")
+    blocks = _pose_blocks(path, frame_ids)
     out = {}
     for fid, b in zip(frame_ids, blocks):
         out[int(fid)] = np.array([float(s) for s in b[:3]])
@@ -54,14 +60,7 @@ def load_motion_yaml(path: Path, frame_ids: list[int]) -> dict[int, np.ndarray]:
 
 def load_motion_yaml_poses(path: Path, frame_ids: list[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """``(R_world_from_cam, centre)`` of every pose of a ``motion.yaml`` (see :func:`load_motion_yaml`)."""
-    text = Path(path).read_text(encoding="utf-8")
-    blocks = re.findall(
-        r"position:\s*x:\s*" + _NUM + r"\s*y:\s*" + _NUM + r"\s*z:\s*" + _NUM
-        + r"\s*orientation:\s*x:\s*" + _NUM + r"\s*y:\s*" + _NUM + r"\s*z:\s*" + _NUM + r"\s*w:\s*" + _NUM,
-        text,
-    )
-    if len(blocks) != len(frame_ids):
-        raise InputError(f"{path}: {len(blocks)} poses but {len(frame_ids)} frame numbers")
+    blocks = _pose_blocks(path, frame_ids)
     return {int(f): (quat_xyzw_to_R(np.array([float(v) for v in b[3:]])), np.array([float(v) for v in b[:3]]))
             for f, b in zip(frame_ids, blocks)}
 
