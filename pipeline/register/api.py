@@ -217,101 +217,28 @@ def register_points(
             prior = Prior(np.asarray(T_init, np.float64), cfg.init_tolerance_mm, cfg.init_tolerance_deg, cfg.init_tolerance_scale)
         return _register_with_cameras(P, C, target, vertices, faces, cfg, prior=prior, space=space,
                                       threads=threads, rng=rng, t_start=t_start)
+    return _register_bare(P, target, cfg, T_init=T_init, threads=threads, rng=rng, t_start=t_start)
+
+
+def _register_bare(P: np.ndarray, target: mt.Target, cfg: RegisterConfig, *, T_init, threads: int | None,
+                   rng: np.random.Generator, t_start: float) -> Registration:
+    """Without camera centres: the bare search (or a local start from ``T_init``), the refinement
+    (fine ICP, then the probe of the weak directions) and the verdict."""
     timings: dict[str, float] = {}
     history: list[dict] = []
     centre = P.mean(axis=0)
     cloud_radius = float(np.sqrt(np.mean(np.sum((P - centre) ** 2, axis=1))))
 
-    refine_opts = IcpOptions(
-        iterations=cfg.refine_iterations,
-        metric=cfg.method,
-        weighting="trim",
-        trim_fraction=cfg.trim_fraction,
-        with_scale=cfg.estimate_scale,
-        threads=threads,
-        rotation_tol_deg=cfg.rotation_tol_deg * 10,
-        translation_tol=cfg.translation_tol * 10,
-        stage="refine",
-    )
+    refine_opts = _refine_options(cfg, threads)
     idx_ref = _subsample(len(P), cfg.refine_points, rng)
     P_ref = P[idx_ref]
-    n_candidates = 0
-    margin = 1.0
     if T_init is None:
-        t0 = time.perf_counter()
-        idx_c = _subsample(len(P), cfg.coarse_points, rng)
-        Ts, s_nom = ini.candidate_transforms(
-            P[idx_c], target, positions=cfg.positions, roll_samples=cfg.roll_samples,
-            so3=cfg.so3_samples, scale_factors=list(cfg.scale_factors), seed=cfg.seed,
-        )
-        n_candidates = len(Ts)
-        # matches farther than the cloud's thickness (at the largest nominal scale) are
-        # rejected by the coarse rounds: right candidates keep theirs, far-off ones are cheap
-        bound = float(np.max(s_nom) * ini.principal_frame(P[idx_c]).thickness)
-        timings["init"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        Ts, scores = ini.batched_coarse_icp(
-            P[idx_c], target, Ts, s_nom, iterations=cfg.coarse_iterations,
-            trim_fraction=cfg.trim_fraction, with_scale=cfg.estimate_scale, threads=threads,
-            max_distance=bound,
-        )
-        order = np.argsort(scores)[: cfg.coarse_keep]
-        Ts, s_nom = Ts[order], s_nom[order]
-        idx_c2 = _subsample(len(P), cfg.coarse2_points, rng)
-        Ts, scores = ini.batched_coarse_icp(
-            P[idx_c2], target, Ts, s_nom, iterations=cfg.coarse2_iterations,
-            trim_fraction=cfg.trim_fraction, with_scale=cfg.estimate_scale, threads=threads,
-            max_distance=bound,
-        )
-        timings["coarse"] = time.perf_counter() - t0
-        # refine the best distinct few
-        t0 = time.perf_counter()
-        picked: list[np.ndarray] = []
-        for i in np.argsort(scores):
-            s_i = np.cbrt(np.linalg.det(Ts[i][:3, :3]))
-            if all(ini.distinct(Ts[i], T, P_ref, 0.05 * cloud_radius * s_i) for T in picked):
-                picked.append(Ts[i])
-            if len(picked) >= cfg.refine_candidates:
-                break
-        refined = []
-        for T in picked:
-            out = run_icp(P_ref, target, T, refine_opts)  # distinct poses: no shared hints
-            s_o = np.cbrt(np.linalg.det(out.T[:3, :3]))
-            refined.append((out.trimmed_rms_mm / s_o, out))
-        refined.sort(key=lambda r: r[0])
-        best_score, best = refined[0]
-        polished_best = None
-        for score, out in refined[1:]:
-            s_b = np.cbrt(np.linalg.det(best.T[:3, :3]))
-            tol = 0.05 * cloud_radius * s_b
-            if not ini.distinct(out.T, best.T, P_ref, tol):
-                continue
-            margin = float((score - best_score) / max(score, 1e-300))
-            if margin >= cfg.min_margin:
-                break
-            # The trimmed residual has plateaus: two starts in one basin can stall apart
-            # (sliding or rolling in a tube). Before calling the fit ambiguous, polish both
-            # with the fine stage's robust objective; if they meet, the runner-up is no
-            # alternative and the next distinct candidate (if any) gives the margin.
-            if polished_best is None:
-                polished_best = run_icp(P_ref, target, best.T, fine_options(cfg, best.T, threads))
-            polished = run_icp(P_ref, target, out.T, fine_options(cfg, out.T, threads))
-            # polished fits in one basin can still stall apart along a flat valley: only one
-            # that lands a quarter of the cloud's radius away is an alternative
-            if not ini.distinct(polished.T, polished_best.T, P_ref, 5.0 * tol):
-                margin = 1.0
-                continue
-            s_p = np.cbrt(np.linalg.det(polished.T[:3, :3]))
-            score_b = polished_best.trimmed_rms_mm / np.cbrt(np.linalg.det(polished_best.T[:3, :3]))
-            score_p = polished.trimmed_rms_mm / s_p
-            margin = float(abs(score_p - score_b) / max(score_p, score_b, 1e-300))
-            if score_p < score_b:  # the polished runner-up fits better: it is the start
-                best, polished_best = polished, polished
-            break
+        best, margin, n_candidates = _bare_starts(P, P_ref, target, cfg, refine_opts, cloud_radius,
+                                                  threads=threads, rng=rng, timings=timings)
         history += best.history
         T_start = best.T
-        timings["refine"] = time.perf_counter() - t0
     else:
+        n_candidates, margin = 0, 1.0
         t0 = time.perf_counter()
         best = run_icp(P_ref, target, np.asarray(T_init, dtype=np.float64), refine_opts)
         history += best.history
@@ -345,7 +272,95 @@ def register_points(
     timings["probe"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
 
-    # assessment
+    return _bare_verdict(P, P_v, idx_f, fine, probe, margin, converged=converged, reason=reason, iterations=iterations,
+                         history=history, timings=timings, n_candidates=n_candidates, noise_v=noise_v, target=target,
+                         cfg=cfg, threads=threads)
+
+
+def _bare_starts(P: np.ndarray, P_ref: np.ndarray, target: mt.Target, cfg: RegisterConfig, refine_opts: IcpOptions,
+                 cloud_radius: float, *, threads: int | None, rng: np.random.Generator, timings: dict):
+    """The bare search: principal-axes candidates, two batched coarse ICP rounds, the best distinct
+    few refined, the runner-up polished for the margin. Returns ``(best refine outcome, margin,
+    candidates)``; fills ``timings`` 'init', 'coarse', 'refine'."""
+    margin = 1.0
+    t0 = time.perf_counter()
+    idx_c = _subsample(len(P), cfg.coarse_points, rng)
+    Ts, s_nom = ini.candidate_transforms(
+        P[idx_c], target, positions=cfg.positions, roll_samples=cfg.roll_samples,
+        so3=cfg.so3_samples, scale_factors=list(cfg.scale_factors), seed=cfg.seed,
+    )
+    n_candidates = len(Ts)
+    # matches farther than the cloud's thickness (at the largest nominal scale) are
+    # rejected by the coarse rounds: right candidates keep theirs, far-off ones are cheap
+    bound = float(np.max(s_nom) * ini.principal_frame(P[idx_c]).thickness)
+    timings["init"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    Ts, scores = ini.batched_coarse_icp(
+        P[idx_c], target, Ts, s_nom, iterations=cfg.coarse_iterations,
+        trim_fraction=cfg.trim_fraction, with_scale=cfg.estimate_scale, threads=threads,
+        max_distance=bound,
+    )
+    order = np.argsort(scores)[: cfg.coarse_keep]
+    Ts, s_nom = Ts[order], s_nom[order]
+    idx_c2 = _subsample(len(P), cfg.coarse2_points, rng)
+    Ts, scores = ini.batched_coarse_icp(
+        P[idx_c2], target, Ts, s_nom, iterations=cfg.coarse2_iterations,
+        trim_fraction=cfg.trim_fraction, with_scale=cfg.estimate_scale, threads=threads,
+        max_distance=bound,
+    )
+    timings["coarse"] = time.perf_counter() - t0
+    # refine the best distinct few
+    t0 = time.perf_counter()
+    picked: list[np.ndarray] = []
+    for i in np.argsort(scores):
+        s_i = np.cbrt(np.linalg.det(Ts[i][:3, :3]))
+        if all(ini.distinct(Ts[i], T, P_ref, 0.05 * cloud_radius * s_i) for T in picked):
+            picked.append(Ts[i])
+        if len(picked) >= cfg.refine_candidates:
+            break
+    refined = []
+    for T in picked:
+        out = run_icp(P_ref, target, T, refine_opts)  # distinct poses: no shared hints
+        s_o = np.cbrt(np.linalg.det(out.T[:3, :3]))
+        refined.append((out.trimmed_rms_mm / s_o, out))
+    refined.sort(key=lambda r: r[0])
+    best_score, best = refined[0]
+    polished_best = None
+    for score, out in refined[1:]:
+        s_b = np.cbrt(np.linalg.det(best.T[:3, :3]))
+        tol = 0.05 * cloud_radius * s_b
+        if not ini.distinct(out.T, best.T, P_ref, tol):
+            continue
+        margin = float((score - best_score) / max(score, 1e-300))
+        if margin >= cfg.min_margin:
+            break
+        # The trimmed residual has plateaus: two starts in one basin can stall apart
+        # (sliding or rolling in a tube). Before calling the fit ambiguous, polish both
+        # with the fine stage's robust objective; if they meet, the runner-up is no
+        # alternative and the next distinct candidate (if any) gives the margin.
+        if polished_best is None:
+            polished_best = run_icp(P_ref, target, best.T, fine_options(cfg, best.T, threads))
+        polished = run_icp(P_ref, target, out.T, fine_options(cfg, out.T, threads))
+        # polished fits in one basin can still stall apart along a flat valley: only one
+        # that lands a quarter of the cloud's radius away is an alternative
+        if not ini.distinct(polished.T, polished_best.T, P_ref, 5.0 * tol):
+            margin = 1.0
+            continue
+        s_p = np.cbrt(np.linalg.det(polished.T[:3, :3]))
+        score_b = polished_best.trimmed_rms_mm / np.cbrt(np.linalg.det(polished_best.T[:3, :3]))
+        score_p = polished.trimmed_rms_mm / s_p
+        margin = float(abs(score_p - score_b) / max(score_p, score_b, 1e-300))
+        if score_p < score_b:  # the polished runner-up fits better: it is the start
+            best, polished_best = polished, polished
+        break
+    timings["refine"] = time.perf_counter() - t0
+    return best, margin, n_candidates
+
+
+def _bare_verdict(P, P_v, idx_f, fine, probe, margin, *, converged, reason, iterations, history, timings, n_candidates,
+                  noise_v, target, cfg, threads) -> Registration:
+    """The verdict on a bare cloud: the fine ICP's own checks, the bare search's margin and the
+    honest verdict's checks that need no camera centres (``_BARE_CLOUD_CHECKS``)."""
     T = fine.T
     scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
     m = fine.matches
@@ -392,6 +407,8 @@ def register_points(
     )
     log.debug("registration: %s", {k: v for k, v in reg.to_json().items() if k != "history"})
     return reg
+
+
 
 
 def _refine_options(cfg: RegisterConfig, threads: int | None) -> IcpOptions:
