@@ -324,6 +324,20 @@ def _write_model(rec, names_all: list[str], dropped: dict[str, str], folder: Pat
     return cameras_path, folder / "sparse.ply", images
 
 
+@dataclass
+class _MatchStats:
+    """Feature and inlier-match counts of the verified database."""
+
+    keypoints: dict[str, int]
+    """Keypoints per image name (SIFT and flow together)."""
+    best_pair: dict[str, int]
+    """Inlier matches of each image with its best neighbour (0: no pair above ``min_num_matches``)."""
+    good_pairs: int
+    """Pairs with at least ``min_num_matches`` inlier matches."""
+    total_inliers: int
+    """Inlier matches over those pairs."""
+
+
 def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
     """Register the keyframes of ``frames_dir``; write the largest model and every fragment.
 
@@ -350,15 +364,66 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
         raise InputError(f"{frames_dir / 'camera.yaml'}: expected the PINHOLE camera of the frames stage")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
+    work = _fresh_work_dir(out_dir)
+    db_path = work / "database.db"
+    mask_dir = _prepare_masks(frames_dir, names, work)
+    use_sift = cfg.matcher != "flow"
+
+    _extract_features(cfg, pycolmap, db_path, frames_dir, names, intr, mask_dir, use_sift)
+    timings["extract_s"] = time.perf_counter() - t0
+    sift_density = _sift_density(db_path, frames_dir, names, pycolmap) if use_sift else None
+    use_flow = _use_flow(cfg, sift_density)
+    ids = _image_ids(db_path, names, pycolmap)
+    verify = _verification_options(cfg, pycolmap)
+    match_stats: dict = {}
+    t = time.perf_counter()
+    pairs = _match_sift(cfg, pycolmap, db_path, work, names, verify) if use_sift else set()
+    timings["sift_match_s"] = time.perf_counter() - t
+    if use_flow:
+        t = time.perf_counter()
+        match_stats = _match_flow(cfg, pycolmap, db_path, frames_dir, names, ids, pairs, use_sift)
+        timings["flow_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    _verify_pairs(pycolmap, db_path, work, names, pairs, verify)
+    timings["verify_s"] = time.perf_counter() - t
+    used = "flow" if not use_sift else ("sift+flow" if use_flow else "sift")
+    what = {"sift": "SIFT features", "flow": "flow-track features", "sift+flow": "features (SIFT + flow tracks)"}[used]
+    stats = _match_statistics(cfg, pycolmap, db_path, frames_dir, names, what)
+
+    log.info("sfm: incremental mapping")
+    t = time.perf_counter()
+    models = _incremental_mapping(cfg, pycolmap, db_path, frames_dir, work, stats)
+    timings["mapping_s"] = time.perf_counter() - t
+    order, kept = _order_and_keep(cfg, models)
+    refined: dict[int, dict] = {}
+    if cfg.final_ba:
+        t = time.perf_counter()
+        refined = _final_ba(cfg, pycolmap, models, kept)
+        timings["final_ba_s"] = time.perf_counter() - t
+    rec = models[kept[0]]
+    member, dropped = _dropped_reasons(cfg, models, order, kept, names, stats, what)
+
+    fragments = _write_fragments(models, kept, names, member, dropped, refined, out_dir)
+    _log_fragments(cfg, models, order, kept, fragments)
+    timings["total_s"] = time.perf_counter() - t0
+    summary = _summary(cfg, models=models, order=order, kept=kept, names=names, member=member, dropped=dropped,
+                       refined=refined, fragments=fragments, stats=stats, pairs=pairs, used=used,
+                       sift_density=sift_density, match_stats=match_stats, timings=timings)
+    return _write_main_model(cfg, rec, names, dropped, fragments, summary, out_dir)
+
+
+def _fresh_work_dir(out_dir: Path) -> Path:
+    """``out_dir/work``, emptied (COLMAP's database, masks and pair lists of this run)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     work = out_dir / "work"
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
-    db_path = work / "database.db"
-    mask_dir = _prepare_masks(frames_dir, names, work)
-    use_sift = cfg.matcher != "flow"
-    use_flow = "flow" in cfg.matcher
+    return work
 
+
+def _extract_features(cfg: SfmConfig, pycolmap, db_path: Path, frames_dir: Path, names: list[str], intr,
+                      mask_dir: Path | None, use_sift: bool) -> None:
+    """The images and the calibrated camera into a new database, with their SIFT features when ``use_sift``."""
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "PINHOLE"
     # camera.yaml uses the OpenCV convention (pixel centres at integers); COLMAP puts them at
@@ -381,66 +446,87 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
         pycolmap.Database.open(db_path).close()  # import_images wants an existing database
         pycolmap.import_images(db_path, frames_dir / "images", camera_mode=pycolmap.CameraMode.SINGLE,
                                image_names=names, options=reader)
-    timings["extract_s"] = time.perf_counter() - t0
-    sift_density = _sift_density(db_path, frames_dir, names, pycolmap) if use_sift else None
+
+
+def _use_flow(cfg: SfmConfig, sift_density: float | None) -> bool:
+    """Whether optical-flow tracks are added: by ``cfg.matcher``, for ``auto`` by the SIFT density."""
+    use_flow = "flow" in cfg.matcher
     if cfg.matcher == "auto":
         # flow tracks where SIFT is sparse (real mucosa ~3 per 1000 valid px at 640x360), SIFT alone
         # where it is plentiful (the demo phantom ~25): there the flow adds matches less exact than SIFT
         use_flow = sift_density < cfg.auto_flow_below_sift_per_kpx
         log.info("sfm: %.1f SIFT features per 1000 valid pixels: %s", sift_density,
                  "adding optical-flow tracks" if use_flow else "SIFT alone")
+    return use_flow
+
+
+def _image_ids(db_path: Path, names: list[str], pycolmap) -> list[int]:
+    """The database image id of each keyframe, in the order of ``names``."""
     db = pycolmap.Database.open(db_path)
     try:
         name_to_id = {img.name: img.image_id for img in db.read_all_images()}
     finally:
         db.close()
-    ids = [name_to_id[n] for n in names]
-    pairs: set[tuple[int, int]] = set()
+    return [name_to_id[n] for n in names]
+
+
+def _verification_options(cfg: SfmConfig, pycolmap):
+    """Two-view geometry options: seeded RANSAC, at least ``min_num_matches`` inliers."""
     verify = pycolmap.TwoViewGeometryOptions()
     verify.ransac.random_seed = cfg.random_seed  # COLMAP's default (-1) seeds from the clock
     verify.min_num_inliers = cfg.min_num_matches
-    match_stats: dict = {}
-    t = time.perf_counter()
-    if use_sift:
-        pairs = set(image_pairs(len(names), cfg))
-        pairs_path = work / "sift_pairs.txt"
-        pairs_path.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in sorted(pairs)), encoding="utf-8")
-        match = pycolmap.FeatureMatchingOptions()
-        match.num_threads = cfg.num_threads
-        match.use_gpu = False
-        match.skip_geometric_verification = True  # verified below, together with the flow matches
-        imported = pycolmap.ImportedPairingOptions()
-        imported.match_list_path = str(pairs_path)
-        log.info("sfm: SIFT matching of %d image pairs", len(pairs))
-        pycolmap.match_image_pairs(db_path, matching_options=match, pairing_options=imported,
-                                   verification_options=verify, device=pycolmap.Device.cpu)
-    timings["sift_match_s"] = time.perf_counter() - t
-    if use_flow:
-        t = time.perf_counter()
-        log.info("sfm: optical-flow tracks through %d keyframes", len(names))
-        grays, masks = _read_gray_and_masks(frames_dir, names)
-        tracks = flow_tracks.track(grays, masks, grid_px=cfg.flow_grid_px, fb_max_px=cfg.flow_fb_max_px,
-                                   min_eig=cfg.flow_min_eig, preset=cfg.flow_preset,
-                                   finest_scale=None if cfg.flow_finest_scale < 0 else cfg.flow_finest_scale,
-                                   refine_lk_px=cfg.flow_refine_lk_px, min_ncc=cfg.flow_min_ncc,
-                                   min_agreeing=cfg.flow_min_agreeing,
-                                   min_survival=cfg.flow_min_survival, overlap_fb_px=cfg.flow_overlap_fb_px,
-                                   max_track_frames=cfg.flow_max_track_frames)
-        del grays, masks
-        db = pycolmap.Database.open(db_path)
-        try:
-            match_stats = _add_flow_matches(db, cfg, tracks, ids, pairs, use_sift)
-        finally:
-            db.close()
-        timings["flow_s"] = time.perf_counter() - t
-    t = time.perf_counter()
+    return verify
+
+
+def _match_sift(cfg: SfmConfig, pycolmap, db_path: Path, work: Path, names: list[str], verify) -> set[tuple[int, int]]:
+    """Raw SIFT matches of the :func:`image_pairs` into the database (verified later); returns the pairs."""
+    pairs = set(image_pairs(len(names), cfg))
+    pairs_path = work / "sift_pairs.txt"
+    pairs_path.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in sorted(pairs)), encoding="utf-8")
+    match = pycolmap.FeatureMatchingOptions()
+    match.num_threads = cfg.num_threads
+    match.use_gpu = False
+    match.skip_geometric_verification = True  # verified below, together with the flow matches
+    imported = pycolmap.ImportedPairingOptions()
+    imported.match_list_path = str(pairs_path)
+    log.info("sfm: SIFT matching of %d image pairs", len(pairs))
+    pycolmap.match_image_pairs(db_path, matching_options=match, pairing_options=imported,
+                               verification_options=verify, device=pycolmap.Device.cpu)
+    return pairs
+
+
+def _match_flow(cfg: SfmConfig, pycolmap, db_path: Path, frames_dir: Path, names: list[str], ids: list[int],
+                pairs: set[tuple[int, int]], use_sift: bool) -> dict:
+    """Optical-flow tracks through the keyframes, added to the database (and ``pairs``); returns their statistics."""
+    log.info("sfm: optical-flow tracks through %d keyframes", len(names))
+    grays, masks = _read_gray_and_masks(frames_dir, names)
+    tracks = flow_tracks.track(grays, masks, grid_px=cfg.flow_grid_px, fb_max_px=cfg.flow_fb_max_px,
+                               min_eig=cfg.flow_min_eig, preset=cfg.flow_preset,
+                               finest_scale=None if cfg.flow_finest_scale < 0 else cfg.flow_finest_scale,
+                               refine_lk_px=cfg.flow_refine_lk_px, min_ncc=cfg.flow_min_ncc,
+                               min_agreeing=cfg.flow_min_agreeing,
+                               min_survival=cfg.flow_min_survival, overlap_fb_px=cfg.flow_overlap_fb_px,
+                               max_track_frames=cfg.flow_max_track_frames)
+    del grays, masks
+    db = pycolmap.Database.open(db_path)
+    try:
+        return _add_flow_matches(db, cfg, tracks, ids, pairs, use_sift)
+    finally:
+        db.close()
+
+
+def _verify_pairs(pycolmap, db_path: Path, work: Path, names: list[str], pairs: set[tuple[int, int]], verify) -> None:
+    """Geometric verification of the raw (SIFT and flow) matches of every pair together."""
     verify_path = work / "pairs.txt"
     verify_path.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in sorted(pairs)), encoding="utf-8")
     log.info("sfm: geometric verification of %d image pairs", len(pairs))
     pycolmap.verify_matches(db_path, verify_path, options=verify)
-    timings["verify_s"] = time.perf_counter() - t
 
-    # feature and inlier-match statistics per image (inlier matches, not just verified pairs)
+
+def _match_statistics(cfg: SfmConfig, pycolmap, db_path: Path, frames_dir: Path, names: list[str],
+                      what: str) -> _MatchStats:
+    """Feature and inlier-match counts per image; StageFailed when no pair has enough inliers."""
+    # inlier matches, not just verified pairs
     db = pycolmap.Database.open(db_path)
     try:
         id_to_name = {img.image_id: img.name for img in db.read_all_images()}
@@ -451,7 +537,6 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
         db.close()
     if len(cams) != 1 or not cams[0].has_prior_focal_length:
         log.warning("database has %d cameras (expected one calibrated camera)", len(cams))
-    inlier_per_image = {n: 0 for n in names}
     best_pair = {n: 0 for n in names}
     good_pairs = 0
     total_inliers = 0
@@ -463,11 +548,8 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
         total_inliers += k
         for i in (i1, i2):
             n = id_to_name[i]
-            inlier_per_image[n] += k
             best_pair[n] = max(best_pair[n], k)
     log.info("sfm: %d image pairs with >= %d inlier matches (%d inlier matches)", good_pairs, cfg.min_num_matches, total_inliers)
-    used = "flow" if not use_sift else ("sift+flow" if use_flow else "sift")
-    what = {"sift": "SIFT features", "flow": "flow-track features", "sift+flow": "features (SIFT + flow tracks)"}[used]
     if good_pairs == 0:
         raise StageFailed(
             "sfm",
@@ -475,32 +557,46 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
             f"{len(names)} frames): the video is textureless, black or without overlap; check the frames in "
             f"{frames_dir / 'images'} or lower sfm.sift_peak_threshold",
         )
+    return _MatchStats(keypoints=keypoints, best_pair=best_pair, good_pairs=good_pairs, total_inliers=total_inliers)
 
-    log.info("sfm: incremental mapping")
-    t = time.perf_counter()
+
+def _incremental_mapping(cfg: SfmConfig, pycolmap, db_path: Path, frames_dir: Path, work: Path,
+                         stats: _MatchStats) -> dict:
+    """COLMAP's incremental mapper on the verified database; StageFailed when it finds no model."""
     maps_dir = work / "models"
     maps_dir.mkdir()
     models = pycolmap.incremental_mapping(db_path, frames_dir / "images", maps_dir, options=mapping_options(cfg, pycolmap))
-    timings["mapping_s"] = time.perf_counter() - t
     if not models:
         raise StageFailed(
             "sfm",
-            f"incremental mapping found no initial pair ({good_pairs} matched pairs, best {max(best_pair.values())} "
-            "inliers); the camera may not move enough between keyframes: use more frames or a larger stride",
+            f"incremental mapping found no initial pair ({stats.good_pairs} matched pairs, best "
+            f"{max(stats.best_pair.values())} inliers); the camera may not move enough between keyframes: use more "
+            "frames or a larger stride",
         )
+    return models
+
+
+def _order_and_keep(cfg: SfmConfig, models: dict) -> tuple[list[int], list[int]]:
+    """Model keys largest first, and those kept as fragments (at least ``min_fragment_frames``, else the largest)."""
     # largest first; ties by points, then by the first image name (a stable order for reruns)
     order = sorted(models, key=lambda k: (-models[k].num_reg_images(), -models[k].num_points3D(),
                                           min(models[k].image(i).name for i in models[k].reg_image_ids())))
     kept = [k for k in order if models[k].num_reg_images() >= cfg.min_fragment_frames] or order[:1]
-    refined: dict[int, dict] = {}
-    if cfg.final_ba:
-        t = time.perf_counter()
-        for k in kept:
-            refined[k] = refine_model(models[k], cfg, pycolmap)
-        timings["final_ba_s"] = time.perf_counter() - t
-        log.info("sfm: final robust bundle adjustment of %d model(s): %d of %d observations above %.1f px dropped",
-                 len(kept), sum(r["observations_dropped"] for r in refined.values()),
-                 sum(r["before"]["observations"] for r in refined.values()), cfg.final_max_error_px)
+    return order, kept
+
+
+def _final_ba(cfg: SfmConfig, pycolmap, models: dict, kept: list[int]) -> dict[int, dict]:
+    """The final robust bundle adjustment (:func:`refine_model`) of each kept model; its report by model key."""
+    refined = {k: refine_model(models[k], cfg, pycolmap) for k in kept}
+    log.info("sfm: final robust bundle adjustment of %d model(s): %d of %d observations above %.1f px dropped",
+             len(kept), sum(r["observations_dropped"] for r in refined.values()),
+             sum(r["before"]["observations"] for r in refined.values()), cfg.final_max_error_px)
+    return refined
+
+
+def _dropped_reasons(cfg: SfmConfig, models: dict, order: list[int], kept: list[int], names: list[str],
+                     stats: _MatchStats, what: str) -> tuple[dict[str, int], dict[str, str]]:
+    """Fragment of each registered keyframe, and why each keyframe is outside the largest model."""
     rec = models[kept[0]]
     member: dict[str, int] = {}
     for f, k in enumerate(kept):
@@ -512,6 +608,7 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
             for i in models[k].reg_image_ids():
                 small.setdefault(models[k].image(i).name, models[k].num_reg_images())
     reg_names = {rec.image(i).name for i in rec.reg_image_ids()}
+    keypoints, best_pair = stats.keypoints, stats.best_pair
     dropped: dict[str, str] = {}  # keyframes outside the largest model
     for n in names:
         if n in reg_names:
@@ -529,10 +626,12 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
             dropped[n] = f"no neighbour with >= {cfg.min_num_matches} inlier matches ({keypoints[n]} {what})"
         else:
             dropped[n] = f"pose not estimated ({best_pair[n]} inlier matches with its best neighbour)"
+    return member, dropped
 
-    registered, total = len(reg_names), len(names)
-    registered_all = len(member)
-    frac_all = registered_all / total
+
+def _write_fragments(models: dict, kept: list[int], names: list[str], member: dict[str, int],
+                     dropped: dict[str, str], refined: dict[int, dict], out_dir: Path) -> list[dict]:
+    """``fragments/<k>/`` of each kept model; their ``sfm.json`` entries."""
     fragments = []
     for f, k in enumerate(kept):
         m = models[k]
@@ -551,30 +650,44 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
             "mean_track_length": float(m.compute_mean_track_length()),
             "final_ba": refined.get(k),
         })
+    return fragments
+
+
+def _log_fragments(cfg: SfmConfig, models: dict, order: list[int], kept: list[int], fragments: list[dict]) -> None:
+    """Log the models dropped as too small, and warn where the track broke into several fragments."""
     extra = sorted(models[k].num_reg_images() for k in order if k not in kept)
     if extra:
         log.info("sfm: %d model(s) below min_fragment_frames %d dropped (sizes %s)", len(extra), cfg.min_fragment_frames, extra)
     if len(kept) > 1:
         log.warning("sfm: the track broke into %d fragments of %s images; the largest is the main model",
                     len(kept), ", ".join(str(fr["registered"]) for fr in fragments))
+
+
+def _summary(cfg: SfmConfig, *, models: dict, order: list[int], kept: list[int], names: list[str],
+             member: dict[str, int], dropped: dict[str, str], refined: dict[int, dict], fragments: list[dict],
+             stats: _MatchStats, pairs: set[tuple[int, int]], used: str, sift_density: float | None,
+             match_stats: dict, timings: dict[str, float]) -> dict:
+    """The content of ``sfm.json``; logs the registration figures."""
+    rec = models[kept[0]]
+    registered, total = len({rec.image(i).name for i in rec.reg_image_ids()}), len(names)
+    registered_all = len(member)
     cam = rec.cameras[next(iter(rec.cameras))]
-    timings["total_s"] = time.perf_counter() - t0
     summary = {
         "registered": registered,
         "total": total,
         "registered_fraction": registered / total,
         "registered_in_fragments": registered_all,
-        "registered_in_fragments_fraction": frac_all,
+        "registered_in_fragments_fraction": registered_all / total,
         "num_models": len(models),
         "model_sizes": [models[k].num_reg_images() for k in order],
         "num_points3D": rec.num_points3D(),
         "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
         "mean_track_length": float(rec.compute_mean_track_length()),
         "final_ba": refined.get(kept[0]),
-        "num_features": sum(keypoints.values()),
+        "num_features": sum(stats.keypoints.values()),
         "num_verified_pairs_tried": len(pairs),
-        "num_matched_pairs": good_pairs,
-        "num_inlier_matches": total_inliers,
+        "num_matched_pairs": stats.good_pairs,
+        "num_inlier_matches": stats.total_inliers,
         "matching": {"matcher": cfg.matcher, "used": used, "sift_per_1000_valid_px": sift_density, **match_stats},
         "camera": {"model": cam.model_name, "params": list(map(float, cam.params))},
         "fragments": fragments,
@@ -585,7 +698,12 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
     log.info("sfm: registered %d of %d keyframes (%.0f %%) in the largest model, %d in %d fragment(s), %d points, "
              "mean track length %.2f", registered, total, 100 * registered / total, registered_all, len(kept),
              rec.num_points3D(), summary["mean_track_length"])
+    return summary
 
+
+def _write_main_model(cfg: SfmConfig, rec, names: list[str], dropped: dict[str, str], fragments: list[dict],
+                      summary: dict, out_dir: Path) -> SfmResult:
+    """The largest model at the top level and ``sfm.json``; StageFailed when the fragments register too few."""
     # the largest fragment also at the top level (the layout of a single-model run)
     cameras_path, sparse_path, _ = _write_model(rec, names, dropped, out_dir)
     summary_path = write_json(out_dir / "sfm.json", summary)
@@ -594,19 +712,20 @@ def run(cfg: SfmConfig, *, frames_dir: Path, out_dir: Path) -> SfmResult:
         cameras_path=cameras_path,
         sparse_path=sparse_path,
         summary_path=summary_path,
-        registered=registered,
-        total=total,
+        registered=summary["registered"],
+        total=summary["total"],
         num_points=rec.num_points3D(),
         mean_reprojection_error_px=summary["mean_reprojection_error_px"],
         dropped=summary["dropped"],
         fragments=fragments,
     )
+    frac_all = summary["registered_in_fragments_fraction"]
     if frac_all < cfg.min_registered_fraction:
         worst = "; ".join(f"{k}: {v}" for k, v in list(summary["dropped"].items())[:3])
         raise StageFailed(
             "sfm",
-            f"registered {registered_all} of {total} keyframes ({100 * frac_all:.0f} % < "
-            f"{100 * cfg.min_registered_fraction:.0f} %) in {len(kept)} fragment(s); "
+            f"registered {summary['registered_in_fragments']} of {summary['total']} keyframes ({100 * frac_all:.0f} % < "
+            f"{100 * cfg.min_registered_fraction:.0f} %) in {len(fragments)} fragment(s); "
             f"e.g. {worst}. Details in {summary_path}",
         )
     return result
