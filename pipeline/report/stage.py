@@ -348,102 +348,204 @@ def _fragment_section(frag: dict) -> tuple[str, str]:
     return "SfM fragments", body + f"<p class='note'>{html.escape(note)}</p>"
 
 
-def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, ct: PlyData, ct_path, extra,
-            reg_dir: Path | None = None, run_dirs=None):
-    from pipeline.report import html as H
-    from pipeline.report import render as R
+# ---------------------------------------------------------------------------------------------- shared parts
 
+
+@dataclass
+class _Aligned:
+    """The cloud, camera path and surface mapped by ``T_ct_from_cloud`` (identity without a registration)."""
+
+    T: np.ndarray
+    pts: np.ndarray
+    path: np.ndarray
+    surf_pts: np.ndarray | None
+
+
+def _align(reg: dict | None, cloud_data: PlyData, surf_data: PlyData | None, centres: np.ndarray) -> _Aligned:
+    """Map the cloud, the camera centres and the surface into the report's frame."""
     T = reg["T_ct_from_cloud"] if reg is not None else np.eye(4)
-    scale = float(reg["scale"]) if reg is not None else 1.0
-    V, F = ct.vertices, ct.faces
+    return _Aligned(T=T, pts=apply(T, cloud_data.vertices), path=apply(T, centres) if len(centres) else centres,
+                    surf_pts=apply(T, surf_data.vertices) if surf_data is not None else None)
+
+
+def _write_page(out_dir: Path, page: str, metrics: dict) -> tuple[Path, Path]:
+    """Write ``report.html`` and ``metrics.json``; return their paths."""
+    return write_text(out_dir / "report.html", page), write_json(out_dir / "metrics.json", metrics)
+
+
+# ---------------------------------------------------------------------------------------------- CT report
+
+
+@dataclass
+class _ErrorMaps:
+    """The cloud (and surface) against the CT mesh, CT frame, mm: per point, per CT vertex, statistics, colours."""
+
+    tree: object
+    areas: np.ndarray
+    signed: np.ndarray
+    closest: np.ndarray
+    cface: np.ndarray
+    coverage: np.ndarray
+    ct_signed: np.ndarray
+    dm: dict
+    crange: float
+    cm: dict
+    hist: object
+    cloud_rgb: np.ndarray
+    err_rgb: np.ndarray
+    surf_signed: np.ndarray | None = None
+    sm: dict | None = None
+
+
+@dataclass
+class _CtFiles:
+    """Paths of the PLY, VTK/VTP and CSV files of the CT report."""
+
+    aligned_cloud: Path
+    aligned_surface: Path | None
+    ct_vtk: Path
+    ct_vtp: Path
+    cloud_vtp: Path
+    errors_csv: Path
+    hist_csv: Path
+    colored: list[Path]
+
+
+def _ct_normals(ct: PlyData, ct_path) -> np.ndarray:
+    """The CT mesh's vertex normals, else (with a warning) those of its winding."""
     if ct.normals is None or not np.all(np.isfinite(ct.normals)):
         log.warning("%s has no vertex normals; using the winding (sign is right only if it faces the lumen)", ct_path)
-        N = vertex_normals(V, F)
-    else:
-        N = ct.normals
-    maxd = float(cfg.max_distance_mm)
+        return vertex_normals(ct.vertices, ct.faces)
+    return ct.normals
 
-    pts = apply(T, cloud_data.vertices)
-    cloud_normals = _rotate_normals(T, cloud_data.normals)
-    from pipeline.spatial import CovarianceTree
 
-    tree = CovarianceTree(V, F)
-    signed, closest, cface = signed_distances(pts, V, F, N, tree=tree)
-    coverage = coverage_distances(pts, V, maxd)
-    areas = vertex_areas(V, F)
-    # per CT vertex: mean signed distance of the points whose closest point lies on a triangle
-    # touching that vertex (NaN where none does): the cloud's error painted onto the CT
-    acc = np.zeros(len(V))
-    cnt = np.zeros(len(V))
+def _paint_onto_ct(n_vertices: int, F: np.ndarray, cface: np.ndarray, signed: np.ndarray) -> np.ndarray:
+    """Per CT vertex, the mean signed distance of the points whose closest triangle touches it (NaN: none)."""
+    # the cloud's error painted onto the CT
+    acc = np.zeros(n_vertices)
+    cnt = np.zeros(n_vertices)
     for k in range(3):
         np.add.at(acc, F[cface, k], signed)
         np.add.at(cnt, F[cface, k], 1.0)
-    ct_signed = np.divide(acc, cnt, out=np.full(len(V), np.nan), where=cnt > 0)
+    return np.divide(acc, cnt, out=np.full(n_vertices, np.nan), where=cnt > 0)
 
-    dm = distance_metrics(signed, cfg.inlier_threshold_mm)
+
+def _ct_error_maps(cfg, V: np.ndarray, F: np.ndarray, N: np.ndarray, al: _Aligned) -> _ErrorMaps:
+    """Signed distances, coverage, the error painted onto the CT, their statistics and colours."""
+    from pipeline.report import render as R
+    from pipeline.spatial import CovarianceTree
+
+    maxd = float(cfg.max_distance_mm)
+    tree = CovarianceTree(V, F)
+    signed, closest, cface = signed_distances(al.pts, V, F, N, tree=tree)
+    coverage = coverage_distances(al.pts, V, maxd)
+    areas = vertex_areas(V, F)
+    ct_signed = _paint_onto_ct(len(V), F, cface, signed)
     crange = signed_color_range(cfg, signed)
-    cm = coverage_metrics(coverage, areas, cfg.coverage_threshold_mm)
-    hist = histogram(signed, -maxd, maxd, cfg.histogram_bin_mm)
+    maps = _ErrorMaps(
+        tree=tree, areas=areas, signed=signed, closest=closest, cface=cface, coverage=coverage, ct_signed=ct_signed,
+        dm=distance_metrics(signed, cfg.inlier_threshold_mm), crange=crange,
+        cm=coverage_metrics(coverage, areas, cfg.coverage_threshold_mm),
+        hist=histogram(signed, -maxd, maxd, cfg.histogram_bin_mm),
+        cloud_rgb=R.colormap_rgb(signed, SIGNED_CMAP[0], -crange, crange),
+        err_rgb=np.where(np.isfinite(ct_signed)[:, None],
+                         R.colormap_rgb(np.nan_to_num(ct_signed), SIGNED_CMAP[0], -crange, crange), 0.75),
+    )
+    if al.surf_pts is not None:
+        maps.surf_signed, _, _ = signed_distances(al.surf_pts, V, F, N, tree=tree)
+        maps.sm = distance_metrics(maps.surf_signed, cfg.inlier_threshold_mm)
+    return maps
 
-    # ---- files
+
+def _write_aligned_plys(out_dir: Path, cloud_data: PlyData, surf_data: PlyData | None, al: _Aligned,
+                        maps: _ErrorMaps, cloud_normals, scalars: dict) -> tuple[Path, Path | None, list[Path]]:
+    """Write the cloud and surface in CT mm with their distances, plain and coloured by them."""
+    from pipeline.report import render as R
+
+    crange = maps.crange
     colored = []
     comments = ["units mm", "frame CT", "distance_mm signed distance to the CT mesh (>0 lumen side)"]
-    scalars = dict(cloud_data.scalars)
-    scalars["distance_mm"] = signed
-    aligned_cloud = write_ply(out_dir / "aligned_cloud.ply", pts, normals=cloud_normals, colors=cloud_data.colors,
+    aligned_cloud = write_ply(out_dir / "aligned_cloud.ply", al.pts, normals=cloud_normals, colors=cloud_data.colors,
                               scalars=scalars, comments=comments)
-    cloud_rgb = R.colormap_rgb(signed, SIGNED_CMAP[0], -crange, crange)
-    colored.append(write_ply(out_dir / "aligned_cloud_distance_colored.ply", pts, normals=cloud_normals,
-                             colors=_rgb8(cloud_rgb),
+    colored.append(write_ply(out_dir / "aligned_cloud_distance_colored.ply", al.pts, normals=cloud_normals,
+                             colors=_rgb8(maps.cloud_rgb),
                              comments=comments + [f"colour {SIGNED_CMAP[0]} over +-{crange} mm"]))
     aligned_surface = None
-    surf_pts = surf_signed = None
-    sm = None
     if surf_data is not None:
-        surf_pts = apply(T, surf_data.vertices)
-        surf_signed, _, _ = signed_distances(surf_pts, V, F, N, tree=tree)
-        sm = distance_metrics(surf_signed, cfg.inlier_threshold_mm)
         sscalars = dict(surf_data.scalars)
-        sscalars["distance_mm"] = surf_signed
-        aligned_surface = write_ply(out_dir / "aligned_surface.ply", surf_pts, faces=surf_data.faces,
-                                    normals=_rotate_normals(T, surf_data.normals), colors=surf_data.colors,
+        sscalars["distance_mm"] = maps.surf_signed
+        aligned_surface = write_ply(out_dir / "aligned_surface.ply", al.surf_pts, faces=surf_data.faces,
+                                    normals=_rotate_normals(al.T, surf_data.normals), colors=surf_data.colors,
                                     scalars=sscalars, comments=comments)
-        colored.append(write_ply(out_dir / "aligned_surface_distance_colored.ply", surf_pts, faces=surf_data.faces,
-                                 colors=_rgb8(R.colormap_rgb(surf_signed, SIGNED_CMAP[0], -crange, crange)),
+        colored.append(write_ply(out_dir / "aligned_surface_distance_colored.ply", al.surf_pts, faces=surf_data.faces,
+                                 colors=_rgb8(R.colormap_rgb(maps.surf_signed, SIGNED_CMAP[0], -crange, crange)),
                                  comments=comments))
+    return aligned_cloud, aligned_surface, colored
+
+
+def _write_ct_meshes(cfg, out_dir: Path, V, F, N, al: _Aligned, maps: _ErrorMaps, cloud_normals,
+                     scalars: dict) -> tuple[Path, Path, Path, list[Path]]:
+    """Write the CT error map (VTP, legacy VTK, two coloured PLYs) and the aligned cloud as VTP."""
+    from pipeline.report import render as R
     from pipeline.report.vtk import write_vtk_polydata, write_vtp_polydata
 
+    maxd = float(cfg.max_distance_mm)
+    coverage = maps.coverage
     ct_scalars = {"coverage_distance_mm": coverage,
                   "covered": (coverage <= cfg.coverage_threshold_mm).astype(np.float64),
-                  "signed_error_mm": ct_signed}
+                  "signed_error_mm": maps.ct_signed}
     ct_vtp = write_vtp_polydata(out_dir / "ct_errormap.vtp", V, F, normals=N, point_scalars=ct_scalars)
-    cloud_vtp = write_vtp_polydata(out_dir / "aligned_cloud.vtp", pts, normals=cloud_normals,
-                                   point_scalars={"distance_mm": signed, **scalars})  # distance_mm first: active
+    cloud_vtp = write_vtp_polydata(out_dir / "aligned_cloud.vtp", al.pts, normals=cloud_normals,
+                                   point_scalars={"distance_mm": maps.signed, **scalars})  # distance_mm first: active
     ct_vtk = write_vtk_polydata(
         out_dir / "ct_errormap.vtk", V, F, normals=N, point_scalars=ct_scalars,
         title=f"endorecon CT error map, mm; coverage capped at {maxd} mm; signed_error_mm NaN where no point",
     )
     cov_rgb = R.colormap_rgb(coverage, COVERAGE_CMAP[0], 0.0, maxd)
-    colored.append(write_ply(out_dir / "ct_coverage_colored.ply", V, faces=F, normals=N, colors=_rgb8(cov_rgb),
-                             scalars={"coverage_distance_mm": coverage},
-                             comments=["units mm", "frame CT", f"colour {COVERAGE_CMAP[0]} over 0..{maxd} mm"]))
-    err_rgb = np.where(np.isfinite(ct_signed)[:, None], R.colormap_rgb(np.nan_to_num(ct_signed), SIGNED_CMAP[0],
-                                                                       -crange, crange), 0.75)
-    colored.append(write_ply(out_dir / "ct_error_colored.ply", V, faces=F, normals=N, colors=_rgb8(err_rgb),
-                             comments=["units mm", "frame CT", "grey: no reconstruction point projects here"]))
+    colored = [
+        write_ply(out_dir / "ct_coverage_colored.ply", V, faces=F, normals=N, colors=_rgb8(cov_rgb),
+                  scalars={"coverage_distance_mm": coverage},
+                  comments=["units mm", "frame CT", f"colour {COVERAGE_CMAP[0]} over 0..{maxd} mm"]),
+        write_ply(out_dir / "ct_error_colored.ply", V, faces=F, normals=N, colors=_rgb8(maps.err_rgb),
+                  comments=["units mm", "frame CT", "grey: no reconstruction point projects here"]),
+    ]
+    return ct_vtp, cloud_vtp, ct_vtk, colored
+
+
+def _write_ct_csvs(cfg, out_dir: Path, al: _Aligned, maps: _ErrorMaps) -> tuple[Path, Path]:
+    """Write ``errors.csv`` (per point: position, signed distance, closest CT point) and ``histogram.csv``."""
+    pts, signed, closest = al.pts, maps.signed, maps.closest
     inlier = np.abs(signed) <= cfg.inlier_threshold_mm
     errors_csv = _write_csv(
         out_dir / "errors.csv",
         ["point_index", "x_mm", "y_mm", "z_mm", "signed_distance_mm", "closest_x_mm", "closest_y_mm",
          "closest_z_mm", "closest_face", "inlier"],
         [np.arange(len(pts)), pts[:, 0], pts[:, 1], pts[:, 2], signed, closest[:, 0], closest[:, 1],
-         closest[:, 2], cface, inlier],
+         closest[:, 2], maps.cface, inlier],
         ["%d", "%.5f", "%.5f", "%.5f", "%.5f", "%.5f", "%.5f", "%.5f", "%d", "%d"],
     )
-    hist_csv = _write_histogram_csv(out_dir / "histogram.csv", "signed_distance_mm", hist)
+    return errors_csv, _write_histogram_csv(out_dir / "histogram.csv", "signed_distance_mm", maps.hist)
 
-    path_ct = apply(T, centres) if len(centres) else centres
-    frag = _ct_fragments(cfg, reg, reg_dir, run_dirs, V, F, N, tree, areas, pts, signed, path_ct) if reg else None
+
+def _write_ct_files(cfg, out_dir: Path, cloud_data: PlyData, surf_data: PlyData | None, V, F, N, al: _Aligned,
+                    maps: _ErrorMaps) -> _CtFiles:
+    """Write every data file of the CT report: PLYs, VTP/VTK and CSVs."""
+    cloud_normals = _rotate_normals(al.T, cloud_data.normals)
+    scalars = dict(cloud_data.scalars)
+    scalars["distance_mm"] = maps.signed
+    aligned_cloud, aligned_surface, colored = _write_aligned_plys(out_dir, cloud_data, surf_data, al, maps,
+                                                                  cloud_normals, scalars)
+    ct_vtp, cloud_vtp, ct_vtk, ct_colored = _write_ct_meshes(cfg, out_dir, V, F, N, al, maps, cloud_normals, scalars)
+    errors_csv, hist_csv = _write_ct_csvs(cfg, out_dir, al, maps)
+    return _CtFiles(aligned_cloud=aligned_cloud, aligned_surface=aligned_surface, ct_vtk=ct_vtk, ct_vtp=ct_vtp,
+                    cloud_vtp=cloud_vtp, errors_csv=errors_csv, hist_csv=hist_csv, colored=colored + ct_colored)
+
+
+def _ct_metrics(cfg, reg: dict | None, scale: float, maps: _ErrorMaps, cloud_data: PlyData, centres: np.ndarray,
+                path_ct: np.ndarray, frag: dict | None, extra: dict | None) -> dict:
+    """The contents of ``metrics.json`` of the CT report (extra metrics merged in)."""
+    maxd = float(cfg.max_distance_mm)
+    dm, cm = maps.dm, maps.cm
     metrics = {
         "mode": "ct",
         "units": "mm",
@@ -463,10 +565,10 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
         },
         "sign_convention": SIGN_CONVENTION,
         "max_distance_mm": maxd,
-        "signed_color_range_mm": crange,
+        "signed_color_range_mm": maps.crange,
         "cloud_to_ct": dm,
         "coverage": cm,
-        "surface_to_ct": sm,
+        "surface_to_ct": maps.sm,
         "reconstruction": {**cloud_statistics(cloud_data.vertices, "sfm_units"),
                            "n_cameras": int(len(centres)),
                            "camera_path_length_mm": path_length(path_ct) if len(centres) else None},
@@ -490,13 +592,21 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
             "on its own; 'merged' = the fragments that registered, together: distances of their points to the CT "
             "and the CT area they cover")
     _merge_extra(metrics, extra)
+    return metrics
 
-    # ---- PNGs
+
+def _ct_pngs(cfg, out_dir: Path, V, F, al: _Aligned, maps: _ErrorMaps, history: list) -> list[tuple[Path, str]]:
+    """Render the CT report's PNGs: histogram, coverage and cloud error per view, registration history."""
+    from pipeline.report import render as R
+
+    maxd = float(cfg.max_distance_mm)
+    crange = maps.crange
+    pts, path_ct = al.pts, al.path
     pngs: list[tuple[Path, str]] = []
-    vp, fp, valp = decimate(V, F, cfg.png_max_faces, {"cov": coverage})
+    vp, fp, valp = decimate(V, F, cfg.png_max_faces, {"cov": maps.coverage})
     sub = _subsample(len(pts), cfg.png_max_points, 0)
     views = R.view_directions(V, cfg.png_views)
-    pngs.append((R.plot_histogram(out_dir / "histogram.png", hist, xlabel="signed distance to CT (mm)",
+    pngs.append((R.plot_histogram(out_dir / "histogram.png", maps.hist, xlabel="signed distance to CT (mm)",
                                   threshold=cfg.inlier_threshold_mm, title="cloud to CT"), "signed distance histogram"))
     for i, view in enumerate(views):
         pngs.append((R.render_scene(out_dir / f"coverage_view{i}.png", view=view,
@@ -505,33 +615,51 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
                                     title=f"CT coverage, view {i}", size_px=cfg.png_size_px),
                      f"CT coverage distance, view {i}"))
         pngs.append((R.render_scene(out_dir / f"cloud_error_view{i}.png", view=view,
-                                    points=(pts[sub], cloud_rgb[sub]), path_points=path_ct,
+                                    points=(pts[sub], maps.cloud_rgb[sub]), path_points=path_ct,
                                     colorbar=(SIGNED_CMAP[0], -crange, crange, "signed distance (mm)"),
                                     title=f"cloud signed distance, view {i}", size_px=cfg.png_size_px),
                      f"cloud signed distance to CT, view {i}"))
-    history = (reg or {}).get("history") or []
     hist_png = R.plot_history(out_dir / "registration_history.png", history) if history else None
     if hist_png is not None:
         pngs.append((hist_png, "registration history"))
+    return pngs
 
-    # ---- HTML
-    vh, fh_, valh = decimate(V, F, cfg.html_max_faces, {"cov": coverage, "err_rgb": _rgb8(err_rgb)})
+
+def _ct_figure_3d(cfg, V, F, surf_data: PlyData | None, centres, names, al: _Aligned, maps: _ErrorMaps,
+                  frag: dict | None) -> dict:
+    """The interactive 3-D view of the CT report: CT coverage/error, cloud, surface, path or fragments."""
+    from pipeline.report import html as H
+
+    maxd = float(cfg.max_distance_mm)
+    crange = maps.crange
+    pts = al.pts
+    vh, fh_, valh = decimate(V, F, cfg.html_max_faces, {"cov": maps.coverage, "err_rgb": _rgb8(maps.err_rgb)})
     subh = _subsample(len(pts), cfg.html_max_points, 0)
     surf_fig = None
-    if surf_pts is not None:
-        sv, sf, sval = decimate(surf_pts, surf_data.faces, cfg.html_max_faces // 2, {"d": surf_signed})
+    if al.surf_pts is not None:
+        sv, sf, sval = decimate(al.surf_pts, surf_data.faces, cfg.html_max_faces // 2, {"d": maps.surf_signed})
         surf_fig = dict(vertices=sv, faces=sf, values=sval["d"], cmin=-crange, cmax=crange, colorscale=SIGNED_CMAP[1],
                         label="surface (signed distance)")
-    fig3d = H.figure_3d(
+    return H.figure_3d(
         mesh=dict(vertices=vh, faces=fh_, values=valh["cov"], cmin=0.0, cmax=maxd, colorscale=COVERAGE_CMAP[1],
                   label="CT coverage (mm)", alt_colors=valh["err_rgb"],
                   alt_label="CT signed error (cloud colour scale; grey: no point)"),
-        cloud=dict(points=pts[subh], values=signed[subh], cmin=-crange, cmax=crange, colorscale=SIGNED_CMAP[1],
+        cloud=dict(points=pts[subh], values=maps.signed[subh], cmin=-crange, cmax=crange, colorscale=SIGNED_CMAP[1],
                    label="signed distance (mm)", name=f"cloud ({len(subh)} of {len(pts)} points)"),
-        surface=surf_fig, path=dict(centres=path_ct, names=names) if len(centres) and frag is None else None,
+        surface=surf_fig, path=dict(centres=al.path, names=names) if len(centres) and frag is None else None,
         fragments=frag["figs"] if frag is not None else None,
     )
-    fighist = H.figure_histogram(hist, xlabel="signed distance to CT (mm)", threshold=cfg.inlier_threshold_mm,
+
+
+def _ct_page(cfg, reg: dict | None, scale: float, n_ct_vertices: int, al: _Aligned, maps: _ErrorMaps,
+             metrics: dict, frag: dict | None, fig3d, history: list, pngs: list[tuple[Path, str]],
+             extra: dict | None) -> str:
+    """The HTML page of the CT report (a failed registration flagged in its subtitle and the log)."""
+    from pipeline.report import html as H
+
+    maxd = float(cfg.max_distance_mm)
+    dm, cm = maps.dm, maps.cm
+    fighist = H.figure_histogram(maps.hist, xlabel="signed distance to CT (mm)", threshold=cfg.inlier_threshold_mm,
                                  title="Cloud to CT, signed distance")
     hist_fig = H.figure_history(history) if history else None
     failed = reg is not None and reg.get("success") is False
@@ -539,12 +667,12 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
         log.warning("registration.json says the registration failed (%s); the error map is not meaningful",
                     reg.get("failure_reason") or reg.get("reason") or "no reason given")
     what = "REGISTRATION FAILED" if frag is None else "FRAGMENT 0 REGISTRATION FAILED"
-    page = H.build_html(
+    return H.build_html(
         title="endorecon report: reconstruction vs CT",
         subtitle=(f"{what} ({reg.get('failure_reason') or reg.get('reason') or 'no reason given'}): "
                   "distances below are not meaningful. " if failed else "")
                  + (f"fragments registered: {metrics['fragments_registered']}; " if frag is not None else "")
-                 + f"{len(pts)} points, {len(V)} CT vertices; CT frame, mm; scale {scale:.4g}; "
+                 + f"{len(al.pts)} points, {n_ct_vertices} CT vertices; CT frame, mm; scale {scale:.4g}; "
                  f"RMS {dm['rms_mm']:.3g} mm, coverage {cm['coverage_percent']:.1f} %",
         alert=failed,
         fig3d=fig3d, fighist=fighist, metrics=metrics,
@@ -553,21 +681,54 @@ def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, c
         sections=[_fragment_section(frag)] if frag is not None else (),
         history=hist_fig, pngs=pngs,
         notes=[f"{k}: {v}" for k, v in metrics["measured"].items()] + [SIGN_CONVENTION,
-               f"Colours: cloud red = lumen side, green = on the wall, blue = behind it (+-{crange} mm);"
+               f"Colours: cloud red = lumen side, green = on the wall, blue = behind it (+-{maps.crange} mm);"
                " CT dark = covered, yellow = "
                f">= {maxd} mm from any point. In the 3-D view the CT is decimated to <= {cfg.html_max_faces} faces "
                f"and the cloud subsampled to <= {cfg.html_max_points} points."],
         extra=extra,
     )
-    report_html = write_text(out_dir / "report.html", page)
-    metrics_json = write_json(out_dir / "metrics.json", metrics)
+
+
+def _run_ct(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, ct: PlyData, ct_path, extra,
+            reg_dir: Path | None = None, run_dirs=None):
+    """The report against a CT mesh: error maps, their files, metrics, PNGs and the page."""
+    scale = float(reg["scale"]) if reg is not None else 1.0
+    V, F = ct.vertices, ct.faces
+    N = _ct_normals(ct, ct_path)
+    al = _align(reg, cloud_data, surf_data, centres)
+    maps = _ct_error_maps(cfg, V, F, N, al)
+    files = _write_ct_files(cfg, out_dir, cloud_data, surf_data, V, F, N, al, maps)
+    frag = (_ct_fragments(cfg, reg, reg_dir, run_dirs, V, F, N, maps.tree, maps.areas, al.pts, maps.signed, al.path)
+            if reg else None)
+    metrics = _ct_metrics(cfg, reg, scale, maps, cloud_data, centres, al.path, frag, extra)
+    history = (reg or {}).get("history") or []
+    pngs = _ct_pngs(cfg, out_dir, V, F, al, maps, history)
+    fig3d = _ct_figure_3d(cfg, V, F, surf_data, centres, names, al, maps, frag)
+    page = _ct_page(cfg, reg, scale, len(V), al, maps, metrics, frag, fig3d, history, pngs, extra)
+    report_html, metrics_json = _write_page(out_dir, page, metrics)
+    dm, cm = maps.dm, maps.cm
     return ReportResult(
-        out_dir=out_dir, report_html=report_html, metrics_json=metrics_json, histogram_csv=hist_csv, mode="ct",
-        aligned_cloud_ply=aligned_cloud, aligned_surface_ply=aligned_surface, ct_vtk=ct_vtk, ct_vtp=ct_vtp,
-        cloud_vtp=cloud_vtp, errors_csv=errors_csv,
-        colored_plys=colored, pngs=[p for p, _ in pngs], rms_mm=dm["rms_mm"], median_mm=dm["median_mm"],
+        out_dir=out_dir, report_html=report_html, metrics_json=metrics_json, histogram_csv=files.hist_csv, mode="ct",
+        aligned_cloud_ply=files.aligned_cloud, aligned_surface_ply=files.aligned_surface, ct_vtk=files.ct_vtk,
+        ct_vtp=files.ct_vtp, cloud_vtp=files.cloud_vtp, errors_csv=files.errors_csv,
+        colored_plys=files.colored, pngs=[p for p, _ in pngs], rms_mm=dm["rms_mm"], median_mm=dm["median_mm"],
         p95_mm=dm["p95_mm"], inlier_fraction=dm["inlier_fraction"], coverage_percent=cm["coverage_percent"],
     )
+
+
+# ---------------------------------------------------------------------------------------------- reconstruction only
+
+
+@dataclass
+class _Quantity:
+    """The per-point quantity that colours a cloud without colours and fills the histogram."""
+
+    values: np.ndarray
+    name: str
+    lo: float
+    hi: float
+    bin_w: float
+    hist: object
 
 
 def _cloud_colour_quantity(cloud_data: PlyData, pts: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, str]:
@@ -582,22 +743,20 @@ def _cloud_colour_quantity(cloud_data: PlyData, pts: np.ndarray, centres: np.nda
     return np.linalg.norm(pts - pts.mean(axis=0), axis=1), "distance_to_centroid"
 
 
-def _run_reconstruction_only(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, extra, run_dirs=None):
-    from pipeline.report import html as H
-    from pipeline.report import render as R
-
-    T = reg["T_ct_from_cloud"] if reg is not None else np.eye(4)
-    units = "mm" if reg is not None else "SfM units"
-    pts = apply(T, cloud_data.vertices)
-    path_pts = apply(T, centres) if len(centres) else centres
-    surf_pts = apply(T, surf_data.vertices) if surf_data is not None else None
-    q, qname = _cloud_colour_quantity(cloud_data, pts, path_pts)
+def _histogram_quantity(cloud_data: PlyData, al: _Aligned) -> _Quantity:
+    """The quantity of the histogram, its 1-99 % range and its 60-bin histogram."""
+    q, qname = _cloud_colour_quantity(cloud_data, al.pts, al.path)
     lo, hi = float(np.percentile(q, 1)), float(np.percentile(q, 99))
     if not hi > lo:
         lo, hi = float(q.min()), float(q.min()) + 1.0
     bin_w = (hi - lo) / 60.0
-    hist = histogram(q, lo, hi, bin_w)
-    hist_csv = _write_histogram_csv(out_dir / "histogram.csv", qname, hist)
+    return _Quantity(values=q, name=qname, lo=lo, hi=hi, bin_w=bin_w, hist=histogram(q, lo, hi, bin_w))
+
+
+def _reconstruction_metrics(cloud_data: PlyData, surf_data: PlyData | None, centres, reg: dict | None,
+                            al: _Aligned, q: _Quantity, units: str, extra: dict | None) -> dict:
+    """The contents of ``metrics.json`` of the reconstruction-only report (extra metrics merged in)."""
+    qname = q.name
     key_units = "mm" if reg is not None else "sfm_units"
     metrics = {
         "mode": "reconstruction_only",
@@ -610,28 +769,36 @@ def _run_reconstruction_only(cfg, out_dir, cloud_data: PlyData, surf_data, centr
                          f"({'from the cloud PLY' if qname in cloud_data.scalars else units})",
         },
         "reconstruction": {
-            **cloud_statistics(pts, key_units),
+            **cloud_statistics(al.pts, key_units),
             "has_colors": cloud_data.colors is not None,
             "has_normals": cloud_data.normals is not None,
             "scalar_properties": sorted(cloud_data.scalars),
             "n_cameras": int(len(centres)),
-            f"camera_path_length_{key_units}": path_length(path_pts),
+            f"camera_path_length_{key_units}": path_length(al.path),
             "surface_vertices": int(len(surf_data.vertices)) if surf_data is not None else None,
             "surface_faces": int(len(surf_data.faces)) if surf_data is not None else None,
         },
-        "histogram": {"quantity": qname, "range": [lo, hi], "bin": bin_w},
+        "histogram": {"quantity": qname, "range": [q.lo, q.hi], "bin": q.bin_w},
     }
     _merge_extra(metrics, extra)
+    return metrics
 
+
+def _reconstruction_pngs(cfg, out_dir: Path, cloud_data: PlyData, surf_data: PlyData | None, al: _Aligned,
+                         q: _Quantity) -> list[tuple[Path, str]]:
+    """Render the reconstruction-only PNGs: histogram, cloud and surface per view."""
+    from pipeline.report import render as R
+
+    pts, path_pts = al.pts, al.path
     if cloud_data.colors is not None:
         rgb = cloud_data.colors.astype(np.float64) / 255.0
         colour_label = None
     else:
-        rgb = R.colormap_rgb(q, "viridis", lo, hi)
-        colour_label = ("viridis", lo, hi, qname)
+        rgb = R.colormap_rgb(q.values, "viridis", q.lo, q.hi)
+        colour_label = ("viridis", q.lo, q.hi, q.name)
     pngs: list[tuple[Path, str]] = []
-    pngs.append((R.plot_histogram(out_dir / "histogram.png", hist, xlabel=qname, title="reconstruction"),
-                 f"histogram of {qname}"))
+    pngs.append((R.plot_histogram(out_dir / "histogram.png", q.hist, xlabel=q.name, title="reconstruction"),
+                 f"histogram of {q.name}"))
     sub = _subsample(len(pts), cfg.png_max_points, 0)
     views = R.view_directions(pts, cfg.png_views)
     for i, view in enumerate(views):
@@ -639,36 +806,40 @@ def _run_reconstruction_only(cfg, out_dir, cloud_data: PlyData, surf_data, centr
                                     path_points=path_pts, colorbar=colour_label, title=f"cloud, view {i}",
                                     size_px=cfg.png_size_px, frame_quantile=0.005), f"cloud, view {i}"))
         if surf_data is not None:
-            sv, sf, sc = decimate(surf_pts, surf_data.faces, cfg.png_max_faces,
+            sv, sf, sc = decimate(al.surf_pts, surf_data.faces, cfg.png_max_faces,
                                   {"c": surf_data.colors} if surf_data.colors is not None else None)
             srgb = sc["c"].astype(np.float64) / 255.0 if "c" in sc else np.full((len(sv), 3), 0.78)
             pngs.append((R.render_scene(out_dir / f"surface_view{i}.png", view=view, mesh=(sv, sf, srgb),
                                         path_points=path_pts, title=f"surface, view {i}", size_px=cfg.png_size_px),
                          f"surface, view {i}"))
-    if run_dirs is not None:
-        from pipeline.report.reconstruction import reconstruction_panels
+    return pngs
 
-        frag_pngs, frag_metrics = reconstruction_panels(out_dir, run_dirs, cloud_data.scalars)
-        pngs += frag_pngs
-        metrics["reconstruction"].update(frag_metrics)
+
+def _reconstruction_page(cfg, cloud_data: PlyData, surf_data: PlyData | None, centres, names, al: _Aligned,
+                         q: _Quantity, metrics: dict, pngs: list[tuple[Path, str]], units: str,
+                         extra: dict | None) -> str:
+    """The HTML page of the reconstruction-only report (3-D view framed on the central 99 % of the cloud)."""
+    from pipeline.report import html as H
+
+    pts, path_pts = al.pts, al.path
     subh = _subsample(len(pts), cfg.html_max_points, 0)
     surf_fig = None
     if surf_data is not None:
-        sv, sf, sc = decimate(surf_pts, surf_data.faces, cfg.html_max_faces,
+        sv, sf, sc = decimate(al.surf_pts, surf_data.faces, cfg.html_max_faces,
                               {"c": surf_data.colors} if surf_data.colors is not None else None)
         surf_fig = dict(vertices=sv, faces=sf, colors=sc.get("c"), label="surface")
     cloud_fig = dict(points=pts[subh], name=f"cloud ({len(subh)} of {len(pts)} points)")
     if cloud_data.colors is not None:
         cloud_fig["colors"] = cloud_data.colors[subh]
     else:
-        cloud_fig.update(values=q[subh], cmin=lo, cmax=hi, colorscale="Viridis", label=qname)
+        cloud_fig.update(values=q.values[subh], cmin=q.lo, cmax=q.hi, colorscale="Viridis", label=q.name)
     lo3, hi3, n_out = robust_frame(pts, path_pts if len(centres) else None)
     fig3d = H.figure_3d(cloud=cloud_fig, surface=surf_fig,
                         path=dict(centres=path_pts, names=names) if len(centres) else None, title_units=units,
                         frame=(lo3, hi3))
-    fighist = H.figure_histogram(hist, xlabel=qname, title=f"Reconstruction: {qname}")
+    fighist = H.figure_histogram(q.hist, xlabel=q.name, title=f"Reconstruction: {q.name}")
     rec = metrics["reconstruction"]
-    page = H.build_html(
+    return H.build_html(
         title="endorecon report: reconstruction (no CT)",
         subtitle=f"{len(pts)} points, {len(centres)} cameras; {metrics['frame']}, {units}",
         fig3d=fig3d, fighist=fighist, metrics=metrics,
@@ -681,7 +852,23 @@ def _run_reconstruction_only(cfg, out_dir, cloud_data: PlyData, surf_data, centr
             f"{n_out} stray points outside it are not drawn there (they are in the PLY files)."],
         extra={"reconstruction": rec, **(extra or {})},
     )
-    report_html = write_text(out_dir / "report.html", page)
-    metrics_json = write_json(out_dir / "metrics.json", metrics)
+
+
+def _run_reconstruction_only(cfg, out_dir, cloud_data: PlyData, surf_data, centres, names, reg, extra, run_dirs=None):
+    """The report without a CT mesh: statistics, PNGs and the page of the reconstruction alone."""
+    units = "mm" if reg is not None else "SfM units"
+    al = _align(reg, cloud_data, surf_data, centres)
+    q = _histogram_quantity(cloud_data, al)
+    hist_csv = _write_histogram_csv(out_dir / "histogram.csv", q.name, q.hist)
+    metrics = _reconstruction_metrics(cloud_data, surf_data, centres, reg, al, q, units, extra)
+    pngs = _reconstruction_pngs(cfg, out_dir, cloud_data, surf_data, al, q)
+    if run_dirs is not None:
+        from pipeline.report.reconstruction import reconstruction_panels
+
+        frag_pngs, frag_metrics = reconstruction_panels(out_dir, run_dirs, cloud_data.scalars)
+        pngs += frag_pngs
+        metrics["reconstruction"].update(frag_metrics)
+    page = _reconstruction_page(cfg, cloud_data, surf_data, centres, names, al, q, metrics, pngs, units, extra)
+    report_html, metrics_json = _write_page(out_dir, page, metrics)
     return ReportResult(out_dir=out_dir, report_html=report_html, metrics_json=metrics_json, histogram_csv=hist_csv,
                         mode="reconstruction_only", pngs=[p for p, _ in pngs])
