@@ -36,17 +36,9 @@ sys.path.insert(0, str(REPO))
 
 from pipeline.spatial import CovarianceTree, _core  # noqa: E402
 from pipeline.spatial.meshes import bent_tube  # noqa: E402
+from bench_closest_point import near_queries  # noqa: E402  (the same query points as the closest-point benchmark)
 
 PEERS = ("spawn", "pool")  # new threads per call (before) / the persistent pool (now)
-
-
-def near_queries(rng, v, f, n, within_mm=1.0):
-    fi = rng.integers(0, f.shape[0], n)
-    w = rng.dirichlet([1, 1, 1], n)
-    on = np.einsum("nk,nkd->nd", w, v[f[fi]])
-    d = rng.normal(size=(n, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    return on + d * rng.uniform(0, within_mm, (n, 1))
 
 
 def time_peers(tree, q, threads, rounds):
