@@ -26,15 +26,11 @@ import numpy as np
 
 def visible_cloud(V, F, poses, rng, n_points=20000, fov_deg=100.0, rays=40, noise_mm=0.1, outliers=0.05):
     from pipeline._o3d import o3d
+    from tests.fixtures.registration import cone_directions
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
-    half = np.tan(np.radians(fov_deg) / 2)
-    u = np.linspace(-half, half, rays)
-    gu, gv = np.meshgrid(u, u)
-    keep = gu**2 + gv**2 <= half**2
-    d_cam = np.column_stack([gu[keep], gv[keep], np.ones(keep.sum())])
-    d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
+    d_cam = cone_directions(fov_deg, rays)
     hits = []
     for T in poses:
         d = d_cam @ T[:3, :3].T

@@ -134,16 +134,24 @@ def check_files(cfg: TrackerConfig, poses: Path, hand_eye: Path | None = None, c
                          "of video frame 0")
 
 
+def _fit_matched(cfg: TrackerConfig, m, T_sensor_from_camera: np.ndarray, T_world_from_cam: np.ndarray,
+                 **kw) -> tuple[np.ndarray, object]:
+    """(tracked camera poses ``T_tracker_from_camera`` of the matched keyframes, the robust similarity
+    fit of their SfM poses to them); raises ``ValueError`` when the fit fails."""
+    T_trk_cam = m.T_tracker_from_sensor @ T_sensor_from_camera
+    w = T_world_from_cam[m.indices]
+    fit = fit_tracker_similarity(w[:, :3, 3], w[:, :3, :3], T_trk_cam[:, :3, 3], T_trk_cam[:, :3, :3],
+                                 accuracy_mm=cfg.accuracy_mm, accuracy_deg=cfg.accuracy_deg, outlier_k=cfg.outlier_k, **kw)
+    return T_trk_cam, fit
+
+
 def _fit_cost(cfg: TrackerConfig, trk, src, fps, offset, T_sensor_from_camera, T_world_from_cam) -> tuple[float, int]:
     """Median normalised residual (position and angle) of the fit at one clock offset, and frames used."""
     m = match_frames(trk, src, mode="timestamp", frame_rate_hz=fps, time_offset_s=offset, max_gap_s=cfg.max_gap_s)
     if len(m.indices) < max(3, cfg.min_matched_fraction * len(src)):
         return float("inf"), len(m.indices)
-    T = m.T_tracker_from_sensor @ T_sensor_from_camera
-    w = T_world_from_cam[m.indices]
     try:
-        fit = fit_tracker_similarity(w[:, :3, 3], w[:, :3, :3], T[:, :3, 3], T[:, :3, :3], accuracy_mm=cfg.accuracy_mm,
-                                     accuracy_deg=cfg.accuracy_deg, outlier_k=cfg.outlier_k, max_rounds=2)
+        _, fit = _fit_matched(cfg, m, T_sensor_from_camera, T_world_from_cam, max_rounds=2)
     except ValueError:
         return float("inf"), len(m.indices)
     e = (fit.position_residual_mm / cfg.accuracy_mm) ** 2 + (fit.rotation_residual_deg / cfg.accuracy_deg) ** 2
@@ -292,11 +300,8 @@ def _fit_fragment(cfg: TrackerConfig, trk, fid: int, fdir: Path, frames_dir: Pat
         entry.update(trusted=False, problems=[f"{len(m.indices)} of {len(names)} keyframes matched a tracker pose "
                                               f"(< 3 or tracker.min_matched_fraction {cfg.min_matched_fraction:g})"])
         return entry, None
-    T_trk_cam = m.T_tracker_from_sensor @ T_sensor_from_camera
-    wfc = wfc_all[m.indices]
     try:
-        fit = fit_tracker_similarity(wfc[:, :3, 3], wfc[:, :3, :3], T_trk_cam[:, :3, 3], T_trk_cam[:, :3, :3],
-                                     accuracy_mm=cfg.accuracy_mm, accuracy_deg=cfg.accuracy_deg, outlier_k=cfg.outlier_k)
+        T_trk_cam, fit = _fit_matched(cfg, m, T_sensor_from_camera, wfc_all)
     except ValueError as exc:
         entry.update(trusted=False, problems=[f"the similarity fit failed: {exc}"])
         return entry, None
@@ -342,11 +347,8 @@ def run(
         offset, offset_search = estimate_time_offset(cfg, trk, src, fps, T_sensor_from_camera, T_world_from_cam)
     m = match_frames(trk, src, mode=cfg.match, frame_rate_hz=fps, time_offset_s=offset, max_gap_s=cfg.max_gap_s)
     _check_overlap(cfg, trk, m, names, src, fps)
-    T_trk_cam = m.T_tracker_from_sensor @ T_sensor_from_camera
-    wfc = T_world_from_cam[m.indices]
     try:
-        fit = fit_tracker_similarity(wfc[:, :3, 3], wfc[:, :3, :3], T_trk_cam[:, :3, 3], T_trk_cam[:, :3, :3],
-                                     accuracy_mm=cfg.accuracy_mm, accuracy_deg=cfg.accuracy_deg, outlier_k=cfg.outlier_k)
+        T_trk_cam, fit = _fit_matched(cfg, m, T_sensor_from_camera, T_world_from_cam)
     except ValueError as exc:
         raise InputError(f"tracker file {trk.path}: {exc}") from exc
     fields, prior, prior_path = _fit_outputs(cfg, fit, names, src, m, T_trk_cam, T_ct_from_tracker, out_dir)
