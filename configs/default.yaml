@@ -696,6 +696,9 @@ register:
   # Correlation length (mm) assumed for that smooth deformation (how many independent
   # patches of it a view averages).
   assess_deformation_correlation_mm: 10.0
+  # One-sided confidence of the upper bound on the deformation that the smooth part of the
+  # residuals allows (the predicted error uses that bound).
+  assess_deformation_confidence: 0.95
   # A refinement from the result (the fine ICP on up to ``refine_points`` of its points) must
   # not move it farther than this (RMS over the points, CT mm): a pose that is not at a minimum
   # of the fit is no result, however well its residuals look (0 = off).

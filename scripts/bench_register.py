@@ -149,6 +149,8 @@ def main() -> int:
     p.add_argument("--bare", action="store_true", help="also run without camera centres")
     p.add_argument("--no-auto", action="store_true", help="skip the automatic registration with cameras (e.g. a bare-only run)")
     p.add_argument("--no-peers", action="store_true")
+    p.add_argument("--deform-mm", type=float, default=0.3,
+                   help="peak smooth deformation of the views (mm; 0.3 = the issue's views, 0 = none)")
     p.add_argument("--peer-views", type=int, default=None,
                    help="run the (slow) peers on the first N views of each target only (default: all)")
     p.add_argument("--json", type=Path, default=None)
@@ -185,7 +187,7 @@ def main() -> int:
         rng = np.random.default_rng(args.seed)
         rows = []
         for i in range(args.views):
-            v = maker.make(rng)
+            v = maker.make(rng, deform_mm=args.deform_mm)
             v._V, v._o3d_target, v._o3d_target_down, v._o3d_target_fpfh = V, tgt, tgt_d, tgt_f
             s_true = float(np.cbrt(np.linalg.det(v.T_cloud_from_ct[:3, :3])))
             row = {"target": name, "view": i, "area_mm2": v.area_mm2, "area_bin": v.area_bin, "eig_ratio": v.eig_ratio,
@@ -246,7 +248,7 @@ def main() -> int:
             if b:
                 calib[f"{m} {lo:.2f}-{min(hi, 1):.2f}"] = {"n": len(b), "within_0.5mm": float(np.mean([x["err_mm"] <= OK_MM for x in b]))}
     out = {"bench": "register_views", "commit": commit, "python": platform.python_version(), "numpy": np.__version__,
-           "open3d": o3d.__version__, "threads": args.threads, "views_per_target": args.views, "seed": args.seed,
+           "open3d": o3d.__version__, "threads": args.threads, "views_per_target": args.views, "seed": args.seed, "deform_mm": args.deform_mm,
            "peer_views": args.peer_views, "load_average": list(__import__("os").getloadavg()),
            "teaser": "not run: cmeel-teaser-plusplus has no wheel for this platform and its source build downloads googletest from GitHub, which this machine cannot reach",
            "results": results, "confidence_calibration": calib}

@@ -424,7 +424,7 @@ def _probe(P_ref: np.ndarray, T: np.ndarray, target: mt.Target, cfg: RegisterCon
     """Neighbouring minima along the weak directions of the fit at ``T`` (:mod:`~.probe`)."""
 
     def score(Tq):
-        f = fit_terms(P_ref, Tq, target, cfg, noise, space=space, cameras=cameras, threads=threads)
+        f = fit_terms(P_ref, Tq, target, cfg, noise, space=space, cameras=cameras, threads=threads, observability=False)
         inl = f["inliers"]
         return f["fit_score"], sv.apply(Tq, P_ref[inl]), target.face_normals[f["faces"][inl]]
 
@@ -472,7 +472,7 @@ def _register_with_cameras(P, C, target, vertices, faces, cfg: RegisterConfig, *
         opts = _refine_options(cfg, threads)
         opts.scale_bounds = (s0 / cfg.refine_scale_range, s0 * cfg.refine_scale_range)
         out = run_icp(P_ref, target, T, opts)
-        f = fit_terms(P_ref, out.T, target, cfg, noise, space=space, cameras=C, threads=threads)
+        f = fit_terms(P_ref, out.T, target, cfg, noise, space=space, cameras=C, threads=threads, observability=False)
         refined.append((f["fit_score"], out))
     refined.sort(key=lambda r: -r[0])
     timings["refine"] = time.perf_counter() - t0

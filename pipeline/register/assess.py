@@ -17,8 +17,9 @@
   information matrix of the inliers on their CT faces; below ``min_eig_ratio`` the view
   cannot fix the pose (e.g. it slides along a straight lumen) and the result is flagged.
 * **Predicted error.** The displacement that a smooth deformation could cause along the weakest
-  direction; the deformation assumed is what the residuals show beyond the cloud's noise
-  (:func:`deformation_estimate_mm`), between a floor and half the allowance. Above
+  direction; the deformation assumed is an upper bound of what the smooth part of the residuals
+  shows, given the part the pose absorbs (:func:`deformation_estimate_mm`), between a floor and
+  half the allowance. Above
   ``assess_max_predicted_error_mm`` the result is flagged as weakly observable.
 """
 
@@ -53,13 +54,23 @@ def information_matrix(points_mm: np.ndarray, normals: np.ndarray) -> tuple[np.n
     """(7x7 point-to-plane information matrix per point, centroid, RMS radius): parameters
     rotation (rad), translation / radius and log-scale about the centroid, so that every
     parameter moves the points by about its value times the RMS radius."""
+    J, c, r = _jacobian(points_mm, normals)
+    return J.T @ J / max(len(J), 1), c, r
+
+
+def information_jacobian(points_mm: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(N,7) point-to-plane Jacobian of :func:`information_matrix` (its rows' outer products
+    sum to N x that matrix)."""
+    return _jacobian(points_mm, normals)[0]
+
+
+def _jacobian(points_mm: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     P = np.asarray(points_mm, float)
     n = np.asarray(normals, float)
     c = P.mean(axis=0)
     r = float(np.sqrt(np.mean(np.sum((P - c) ** 2, axis=1)))) or 1.0
     x = (P - c) / r
-    J = np.hstack([np.cross(x, n), n, np.einsum("ij,ij->i", n, x)[:, None]])
-    return J.T @ J / max(len(P), 1), c, r
+    return np.hstack([np.cross(x, n), n, np.einsum("ij,ij->i", n, x)[:, None]]), c, r
 
 
 def information_eig_ratio(points_mm: np.ndarray, normals: np.ndarray) -> tuple[float, np.ndarray]:
@@ -80,25 +91,55 @@ def predicted_error_mm(points_mm: np.ndarray, normals: np.ndarray, deformation_m
     return float(deformation_mm / np.sqrt(lam) / np.sqrt(patches))
 
 
-def deformation_estimate_mm(inliers_mm: np.ndarray, rms_mm: float, noise_mm: float, cfg) -> float:
-    """RMS smooth deformation (mm) the predictor assumes for a pose: what the inliers' residual
-    shows beyond the cloud's own noise, corrected for the part the 7 pose parameters absorb
-    (a random field of ``assess_deformation_correlation_mm`` over the view's independent patches),
-    kept within [``assess_deformation_min_mm``, ``assess_deformation_mm`` / 2].
+def deformation_estimate_mm(inliers_mm: np.ndarray, normals: np.ndarray, residuals_mm: np.ndarray, noise_mm: float,
+                            cfg, *, max_points: int = 800, max_disc_points: int = 50_000) -> float:
+    """RMS smooth deformation (mm) the predictor assumes for a pose: a one-sided upper bound of
+    what the residuals show, kept within [``assess_deformation_min_mm``, ``assess_deformation_mm`` / 2].
 
-    A wrong pose shows its misfit as residual and gets the full allowance; a cloud that fits to
-    its noise cannot hide a deformation that would move the pose by much."""
+    Model: the deformation is a random field along the normals with a Gaussian covariance of
+    correlation length L = ``assess_deformation_correlation_mm`` and RMS sigma; the pose absorbs
+    the part of it in the span of the 7 point-to-plane Jacobian columns, the rest stays in the
+    residual. The smooth part of the residual is measured by averaging the signed residuals over
+    discs of radius L/4 (less the noise variance that each average keeps, which makes the
+    estimate insensitive to the noise level's own error, plus twice that part's own spread);
+    its energy is sigma^2 x tr(M), with
+    M = (I - P) K (I - P) on up to ``max_points`` inliers. sigma^2 gets the upper bound at
+    ``assess_deformation_confidence`` from a chi-square of tr(M)^2 / tr(M^2) degrees of freedom
+    (how many independent patches the residual sees). A view the pose absorbs almost wholly
+    (a few patches across) has few degrees of freedom and a wide bound: its residual says little.
+    A wrong pose shows its misfit as residual and gets the full allowance."""
+    from scipy.stats import chi2
+
     hi = cfg.assess_deformation_mm / 2
     lo = min(cfg.assess_deformation_min_mm, hi)
-    if len(inliers_mm) < 8 or not np.isfinite(rms_mm):
+    P = np.asarray(inliers_mm, np.float64)
+    if len(P) < 16:
         return hi
-    c = inliers_mm.mean(axis=0)
-    r = float(np.sqrt(np.mean(np.sum((inliers_mm - c) ** 2, axis=1))))
-    patches = max(1.0, np.pi * r * r / cfg.assess_deformation_correlation_mm ** 2)
-    if patches <= 8.0:  # the pose can absorb most of it: the residual says nothing
+    res = np.asarray(residuals_mm, np.float64)
+    nrm = np.asarray(normals, np.float64)
+    if len(P) > max_disc_points:  # the discs' averages need density, not every point of a dense cloud
+        keep = np.linspace(0, len(P) - 1, max_disc_points).astype(np.int64)
+        P, res, nrm = P[keep], res[keep], nrm[keep]
+    L = cfg.assess_deformation_correlation_mm
+    k = np.linspace(0, len(P) - 1, min(max_points, len(P))).astype(np.int64)
+    discs = cKDTree(P).query_ball_point(P[k], L / 4)
+    count = np.array([len(b) for b in discs], np.float64)
+    smooth = np.array([res[b].mean() for b in discs])
+    noise_part = float(np.sum(noise_mm ** 2 / count))
+    # the noise part has a spread of its own (~ sqrt(2 / independent discs) of it): two of
+    # those are added, so that a residual at the noise on a view of few discs bounds nothing
+    spread = np.sqrt(2.0 / max(1.0, len(P) / float(count.mean()))) * noise_part
+    energy = max(float(np.sum(smooth ** 2)) - noise_part, 0.0) + 2.0 * spread
+    Q = np.linalg.qr(information_jacobian(P[k], nrm[k]))[0]
+    K = np.exp(-np.sum((P[k, None] - P[None, k]) ** 2, axis=2) / (2 * L * L))
+    IPK = K - Q @ (Q.T @ K)
+    M = IPK - (IPK @ Q) @ Q.T
+    trM, trM2 = float(np.trace(M)), float(np.sum(M * M))
+    if trM <= 1e-9 * len(k) or trM2 <= 0:
         return hi
-    excess2 = max(rms_mm * rms_mm - noise_mm * noise_mm, 0.0) * patches / (patches - 7.0)
-    return float(np.clip(np.sqrt(excess2), lo, hi))
+    dof = trM * trM / trM2
+    sigma2 = energy / (trM2 / trM * chi2.ppf(1.0 - cfg.assess_deformation_confidence, dof))
+    return float(np.clip(np.sqrt(sigma2), lo, hi))
 
 
 def weakest_mode(vec: np.ndarray, axis_mm: np.ndarray | None = None) -> str:
@@ -148,8 +189,10 @@ class Assessment:
 
 
 def fit_terms(points: np.ndarray, T: np.ndarray, target, cfg, noise_cloud: float, *, space=None,
-              cameras: np.ndarray | None = None, threads: int | None = None) -> dict:
-    """Residual, inlier, free-space and observability terms of pose ``T`` (no verdict)."""
+              cameras: np.ndarray | None = None, threads: int | None = None, observability: bool = True) -> dict:
+    """Residual, inlier, free-space and (with ``observability``) observability terms of pose
+    ``T`` (no verdict); the fit score alone, as the search and the margin compare poses, needs
+    no observability terms."""
     P = np.asarray(points, np.float64)
     s = float(np.cbrt(np.linalg.det(T[:3, :3])))
     X = sv.apply(T, P)
@@ -184,18 +227,24 @@ def fit_terms(points: np.ndarray, T: np.ndarray, target, cfg, noise_cloud: float
     # threshold) times the visible fraction, 0 with a camera outside the lumen
     kern = float(np.mean(np.maximum(0.0, 1.0 - (dist / thr) ** 2)))
     out["fit_score"] = kern * out["visible_fraction"] * float(out["cameras_in_lumen"])
-    if inl.sum() >= 7:
-        ratio, vec = information_eig_ratio(X[inl], target.face_normals[faces[inl]])
-    else:
-        ratio, vec = 0.0, np.eye(7)[3]
-    out["eig_ratio"], out["weakest"] = ratio, vec
-    out["deformation_mm"] = deformation_estimate_mm(X[inl], rms, noise_mm, cfg)
-    out["predicted_error_mm"] = (predicted_error_mm(X[inl], target.face_normals[faces[inl]], out["deformation_mm"],
-                                                    cfg.assess_deformation_correlation_mm) if inl.sum() >= 7 else np.inf)
+    if observability:
+        out.update(_observability_terms(X[inl], target.face_normals[faces[inl]], np.asarray(r.points)[inl], noise_mm, cfg))
     c = X[inl].mean(axis=0) if inl.any() else X.mean(axis=0)
     rad = float(np.sqrt(np.mean(np.sum((X[inl] - c) ** 2, axis=1)))) if inl.sum() > 3 else 0.0
     out["relative_rms"] = rms / max(rad, 1e-300)
     return out
+
+
+def _observability_terms(X_mm: np.ndarray, normals: np.ndarray, closest_mm: np.ndarray, noise_mm: float, cfg) -> dict:
+    """eig_ratio, weakest direction, deformation estimate and predicted error of inliers ``X_mm``
+    on their closest CT points and face normals."""
+    if len(X_mm) < 7:
+        return dict(eig_ratio=0.0, weakest=np.eye(7)[3], deformation_mm=cfg.assess_deformation_mm / 2, predicted_error_mm=np.inf)
+    ratio, vec = information_eig_ratio(X_mm, normals)
+    signed = np.einsum("ij,ij->i", X_mm - np.asarray(closest_mm, np.float64), normals)
+    deformation = deformation_estimate_mm(X_mm, normals, signed, noise_mm, cfg)
+    return dict(eig_ratio=ratio, weakest=vec, deformation_mm=deformation,
+                predicted_error_mm=predicted_error_mm(X_mm, normals, deformation, cfg.assess_deformation_correlation_mm))
 
 
 def assess_pose(points: np.ndarray, T: np.ndarray, target, cfg, *, space=None, cameras=None,
@@ -257,7 +306,7 @@ def assess_pose(points: np.ndarray, T: np.ndarray, target, cfg, *, space=None, c
         d = sv.apply(Ta, ref) - sv.apply(T, ref)
         if np.sqrt(np.mean(np.sum(d * d, axis=1))) <= cfg.assess_distinct_mm:
             continue
-        fa = fit_terms(P, Ta, target, cfg, noise_cloud, space=space, cameras=cameras, threads=threads)
+        fa = fit_terms(P, Ta, target, cfg, noise_cloud, space=space, cameras=cameras, threads=threads, observability=False)
         m = (f["fit_score"] - fa["fit_score"]) / max(f["fit_score"], fa["fit_score"], 1e-300)
         margin = min(margin, float(m))
     if margin < cfg.assess_min_margin:

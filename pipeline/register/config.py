@@ -220,6 +220,10 @@ class RegisterConfig:
     """Correlation length (mm) assumed for that smooth deformation (how many independent
     patches of it a view averages)."""
 
+    assess_deformation_confidence: float = 0.95
+    """One-sided confidence of the upper bound on the deformation that the smooth part of the
+    residuals allows (the predicted error uses that bound)."""
+
     assess_stationary_mm: float = 0.25
     """A refinement from the result (the fine ICP on up to ``refine_points`` of its points) must
     not move it farther than this (RMS over the points, CT mm): a pose that is not at a minimum

@@ -83,14 +83,32 @@ def test_registration_of_the_ringed_view_is_no_false_success(ringed):
 
 
 def test_deformation_estimate_follows_the_residuals():
+    """The bound on the deformation follows the smooth part of the residuals, never the truth
+    from below, and says nothing where the pose absorbs the deformation."""
     cfg = RegisterConfig()
     rng = np.random.default_rng(1)
-    X = np.column_stack([rng.uniform(-30, 30, 4000), rng.uniform(-30, 30, 4000), np.zeros(4000)])  # 60 mm across
-    hi = cfg.assess_deformation_mm / 2
-    # residuals at the noise: the floor; far above it: half the allowance; in between: more residual, more deformation
-    assert deformation_estimate_mm(X, 0.1, 0.1, cfg) == pytest.approx(cfg.assess_deformation_min_mm)
-    assert deformation_estimate_mm(X, 1.0, 0.1, cfg) == pytest.approx(hi)
-    a, b = deformation_estimate_mm(X, 0.12, 0.1, cfg), deformation_estimate_mm(X, 0.15, 0.1, cfg)
-    assert cfg.assess_deformation_min_mm < a < b <= hi
-    # a view of few correlation patches: the pose absorbs a deformation, the residual says nothing
-    assert deformation_estimate_mm(X / 10, 0.1, 0.1, cfg) == pytest.approx(hi)
+    n = 4000
+    X = np.column_stack([rng.uniform(-30, 30, n), rng.uniform(-30, 30, n), np.zeros(n)])  # 60 mm across
+    N = np.tile([0.0, 0.0, 1.0], (n, 1))
+    hi, lo = cfg.assess_deformation_mm / 2, cfg.assess_deformation_min_mm
+    noise = 0.1 * rng.standard_normal(n)
+
+    def field(rms):  # a smooth field along the normals: plane waves of 15-25 mm wavelength
+        f = sum(np.sin(X[:, :2] @ (2 * np.pi / rng.uniform(15, 25) * rng.normal(size=2) / 1.4) + rng.uniform(0, 6.3))
+                for _ in range(4))
+        f -= np.polyval(np.polyfit(X[:, 0], f, 1), X[:, 0])  # what a tilt of the pose would take out
+        return f * rms / np.sqrt(np.mean(f ** 2))
+
+    # residuals at the noise: the floor
+    assert deformation_estimate_mm(X, N, noise, 0.1, cfg) == pytest.approx(lo)
+    # far above it: half the allowance
+    assert deformation_estimate_mm(X, N, noise + field(1.0), 0.1, cfg) == pytest.approx(hi)
+    # in between: more smooth residual, more deformation, and the bound is above the field's RMS
+    a, b = deformation_estimate_mm(X, N, noise + field(0.06), 0.1, cfg), deformation_estimate_mm(X, N, noise + field(0.1), 0.1, cfg)
+    assert 0.06 <= a < b <= hi and b >= 0.1
+    # a noise level stated 20 % too high or too low changes it little (the discs average the noise out)
+    for wrong in (0.08, 0.12):
+        assert deformation_estimate_mm(X, N, noise + field(0.1), wrong, cfg) == pytest.approx(b, rel=0.1)
+    # a view of 6 mm across, a fraction of one correlation patch: the pose absorbs a deformation,
+    # the residual says nothing, and the bound is the allowance's
+    assert deformation_estimate_mm(X / 10, N, noise, 0.1, cfg) == pytest.approx(hi)
