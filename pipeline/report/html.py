@@ -57,6 +57,11 @@ def _fmt(v) -> str:
     return s if len(s) < 300 else s[:297] + "..."
 
 
+def _num_class(v) -> str:
+    """The attribute that right-aligns a table cell holding a number (not a bool)."""
+    return ' class="num"' if isinstance(v, (int, float)) and not isinstance(v, bool) else ""
+
+
 def metrics_table(metrics: dict, skip: tuple[str, ...] = ()) -> str:
     """Nested dict -> two-column HTML table (keys joined with '.')."""
     rows = []
@@ -69,8 +74,7 @@ def metrics_table(metrics: dict, skip: tuple[str, ...] = ()) -> str:
             if isinstance(v, dict):
                 walk(key + ".", v)
             else:
-                cls = ' class="num"' if isinstance(v, (int, float)) and not isinstance(v, bool) else ""
-                rows.append(f"<tr><td>{html.escape(key)}</td><td{cls}>{html.escape(_fmt(v))}</td></tr>")
+                rows.append(f"<tr><td>{html.escape(key)}</td><td{_num_class(v)}>{html.escape(_fmt(v))}</td></tr>")
 
     walk("", metrics)
     return "<table>" + "".join(rows) + "</table>"
@@ -87,8 +91,7 @@ def table(header: list[str], rows: list[list], colors: list[str | None] | None =
             cells.append(f"<td><span style='display:inline-block;width:12px;height:12px;background:{c}'></span></td>"
                          if c else "<td></td>")
         for v in r:
-            cls = ' class="num"' if isinstance(v, (int, float)) and not isinstance(v, bool) else ""
-            cells.append(f"<td{cls}>{'' if v is None else html.escape(_fmt(v))}</td>")
+            cells.append(f"<td{_num_class(v)}>{'' if v is None else html.escape(_fmt(v))}</td>")
         out.append("<tr>" + "".join(cells) + "</tr>")
     return "".join(out) + "</table>"
 
@@ -104,6 +107,135 @@ def _div(fig, div_id: str, width: int, height: int) -> str:
         full_html=False, include_plotlyjs=False, div_id=div_id, default_width=f"{width}px",
         default_height=f"{height}px", config={"displaylogo": False, "responsive": False},
     )
+
+
+def _xyz(p: np.ndarray) -> dict:
+    """Plotly's x, y, z arguments of the points ``p`` (N, 3)."""
+    return dict(x=p[:, 0], y=p[:, 1], z=p[:, 2])
+
+
+def _mesh_xyz_ijk(m: dict) -> dict:
+    """Plotly Mesh3d's x, y, z, i, j, k arguments of ``m["vertices"]`` and ``m["faces"]`` (float32, int32)."""
+    v, f = np.asarray(m["vertices"], np.float32), np.asarray(m["faces"], np.int32)
+    return dict(**_xyz(v), i=f[:, 0], j=f[:, 1], k=f[:, 2])
+
+
+def _rgb_strings(colors) -> list[str]:
+    """``rgb(r,g,b)`` strings of (N, 3) 0-255 colours."""
+    return [f"rgb({r},{g},{b})" for r, g, b in np.asarray(colors, int)]
+
+
+def _colorbar(label: str, *, y: float) -> dict:
+    """A colour bar titled ``label`` at the right edge, centred at height ``y`` (CT below, cloud above)."""
+    return dict(title=dict(text=label, side="right"), x=1.0, len=0.45, y=y, thickness=14)
+
+
+def _ct_traces(mesh: dict) -> list:
+    """The CT mesh coloured by ``values`` and, with ``alt_colors``, its hidden alternative colouring."""
+    import plotly.graph_objects as go
+
+    geometry = _mesh_xyz_ijk(mesh)
+    lighting = dict(ambient=0.6, diffuse=0.6, specular=0.1)
+    traces = [go.Mesh3d(
+        **geometry,
+        intensity=np.asarray(mesh["values"], np.float32), cmin=mesh["cmin"], cmax=mesh["cmax"],
+        colorscale=mesh["colorscale"], opacity=0.55, name=mesh["label"], showlegend=True,
+        colorbar=_colorbar(mesh["label"], y=0.25),
+        flatshading=False, lighting=lighting, hoverinfo="skip",
+    )]
+    if mesh.get("alt_colors") is not None:
+        traces.append(go.Mesh3d(
+            **geometry, vertexcolor=_rgb_strings(mesh["alt_colors"]),
+            opacity=0.55, name=mesh.get("alt_label", "CT (alternative colour)"), showlegend=True, visible=False,
+            lighting=lighting, hoverinfo="skip",
+        ))
+    return traces
+
+
+def _surface_trace(surface: dict, *, with_ct: bool):
+    """The reconstructed surface by ``values``, ``colors`` or one colour; behind a legend click ``with_ct``."""
+    import plotly.graph_objects as go
+
+    if surface.get("values") is not None:
+        kw = dict(intensity=np.asarray(surface["values"], np.float32), cmin=surface["cmin"], cmax=surface["cmax"],
+                  colorscale=surface["colorscale"], showscale=False)
+    elif surface.get("colors") is not None:
+        kw = dict(vertexcolor=_rgb_strings(surface["colors"]))
+    else:
+        kw = dict(color="#c8b4a0")
+    return go.Mesh3d(**_mesh_xyz_ijk(surface), name=surface.get("label", "surface"), showlegend=True,
+                     visible="legendonly" if with_ct else True, hoverinfo="skip", **kw)
+
+
+def _cloud_trace(cloud: dict, *, hidden: bool):
+    """The cloud's markers by ``values`` (with a colour bar and hover values) or by ``colors``."""
+    import plotly.graph_objects as go
+
+    p = np.asarray(cloud["points"], np.float32)
+    if cloud.get("values") is not None:
+        marker = dict(size=2, color=np.asarray(cloud["values"], np.float32), cmin=cloud["cmin"], cmax=cloud["cmax"],
+                      colorscale=cloud["colorscale"], colorbar=_colorbar(cloud["label"], y=0.75))
+        hover = dict(hovertemplate=f"{cloud['label']}: %{{marker.color:.3f}}<extra></extra>")
+    else:
+        marker = dict(size=2, color=_rgb_strings(cloud["colors"]))
+        hover = dict(hoverinfo="skip")
+    return go.Scatter3d(**_xyz(p), mode="markers", marker=marker, name=cloud.get("name", "cloud"),
+                        visible="legendonly" if hidden else True, **hover)
+
+
+def _fragment_traces(fragments: list[dict]) -> list:
+    """Per SfM fragment: its points in its colour and its camera path, dashed in the same colour."""
+    import plotly.graph_objects as go
+
+    traces = []
+    for fr in fragments:
+        p = np.asarray(fr["points"], np.float32).reshape(-1, 3)
+        traces.append(go.Scatter3d(**_xyz(p), mode="markers", name=fr["name"],
+                                   marker=dict(size=2, color=fr["color"]), hoverinfo="name"))
+        c = fr.get("centres")
+        if c is not None and len(c):
+            c = np.asarray(c, np.float32)
+            traces.append(go.Scatter3d(**_xyz(c), mode="lines", showlegend=False,
+                                       name=f"{fr['name']}: camera path", hoverinfo="name",
+                                       line=dict(color=fr["color"], width=4, dash="dash")))
+    return traces
+
+
+def _path_trace(path: dict):
+    """The camera path: camera centres as an orange line with markers, image names on hover."""
+    import plotly.graph_objects as go
+
+    c = np.asarray(path["centres"], np.float32)
+    return go.Scatter3d(**_xyz(c), mode="lines+markers", name="camera path",
+                        line=dict(color="#ff7f0e", width=5), marker=dict(size=3, color="#ff7f0e"),
+                        text=list(path.get("names", [])), hoverinfo="text")
+
+
+def _ct_menus(mesh_idx: int, alt_idx: int | None) -> list[dict]:
+    """Buttons for the CT opacity and, with an alternative colouring, for switching to it."""
+    both = [mesh_idx] if alt_idx is None else [mesh_idx, alt_idx]
+    menus = [dict(type="buttons", direction="right", x=0.0, y=1.0, xanchor="left", yanchor="top",
+                  pad=dict(l=4, t=4), buttons=[
+                      dict(label=lab, method="restyle", args=[{"opacity": op}, both])
+                      for lab, op in (("CT translucent", 0.55), ("CT opaque", 1.0), ("CT faint", 0.15))])]
+    if alt_idx is not None:
+        menus.append(dict(type="buttons", direction="right", x=0.0, y=0.93, xanchor="left", yanchor="top",
+                          pad=dict(l=4, t=4), buttons=[
+                              dict(label="CT: coverage", method="restyle",
+                                   args=[{"visible": [True, False]}, [mesh_idx, alt_idx]]),
+                              dict(label="CT: signed error", method="restyle",
+                                   args=[{"visible": [False, True]}, [mesh_idx, alt_idx]])]))
+    return menus
+
+
+def _set_frame(fig, frame) -> None:
+    """Fix the scene's axis ranges to ``frame`` = (lo, hi), with the aspect ratio of its box."""
+    lo, hi = (np.asarray(a, np.float64) for a in frame[:2])
+    size = hi - lo
+    fig.update_layout(scene=dict(
+        xaxis_range=[float(lo[0]), float(hi[0])], yaxis_range=[float(lo[1]), float(hi[1])],
+        zaxis_range=[float(lo[2]), float(hi[2])], aspectmode="manual",
+        aspectratio=dict(zip("xyz", (float(v) for v in size / size.max())))))
 
 
 def figure_3d(*, mesh=None, cloud=None, surface=None, path=None, title_units: str = "mm", frame=None,
@@ -124,83 +256,16 @@ def figure_3d(*, mesh=None, cloud=None, surface=None, path=None, title_units: st
     """
     import plotly.graph_objects as go
 
-    traces = []
-    mesh_idx = alt_idx = None
-    if mesh is not None:
-        v, f = np.asarray(mesh["vertices"], np.float32), np.asarray(mesh["faces"], np.int32)
-        mesh_idx = len(traces)
-        traces.append(go.Mesh3d(
-            x=v[:, 0], y=v[:, 1], z=v[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2],
-            intensity=np.asarray(mesh["values"], np.float32), cmin=mesh["cmin"], cmax=mesh["cmax"],
-            colorscale=mesh["colorscale"], opacity=0.55, name=mesh["label"], showlegend=True,
-            colorbar=dict(title=dict(text=mesh["label"], side="right"), x=1.0, len=0.45, y=0.25, thickness=14),
-            flatshading=False, lighting=dict(ambient=0.6, diffuse=0.6, specular=0.1), hoverinfo="skip",
-        ))
-        if mesh.get("alt_colors") is not None:
-            alt_idx = len(traces)
-            traces.append(go.Mesh3d(
-                x=v[:, 0], y=v[:, 1], z=v[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2],
-                vertexcolor=[f"rgb({r},{g},{b})" for r, g, b in np.asarray(mesh["alt_colors"], int)],
-                opacity=0.55, name=mesh.get("alt_label", "CT (alternative colour)"), showlegend=True, visible=False,
-                lighting=dict(ambient=0.6, diffuse=0.6, specular=0.1), hoverinfo="skip",
-            ))
+    traces = _ct_traces(mesh) if mesh is not None else []  # the CT first: the menus address traces 0 and 1
     if surface is not None:
-        v, f = np.asarray(surface["vertices"], np.float32), np.asarray(surface["faces"], np.int32)
-        kw = {}
-        if surface.get("values") is not None:
-            kw = dict(intensity=np.asarray(surface["values"], np.float32), cmin=surface["cmin"], cmax=surface["cmax"],
-                      colorscale=surface["colorscale"], showscale=False)
-        elif surface.get("colors") is not None:
-            kw = dict(vertexcolor=[f"rgb({r},{g},{b})" for r, g, b in np.asarray(surface["colors"], int)])
-        else:
-            kw = dict(color="#c8b4a0")
-        traces.append(go.Mesh3d(x=v[:, 0], y=v[:, 1], z=v[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2],
-                                name=surface.get("label", "surface"), showlegend=True,
-                                visible="legendonly" if mesh is not None else True, hoverinfo="skip", **kw))
+        traces.append(_surface_trace(surface, with_ct=mesh is not None))
     if cloud is not None and len(cloud["points"]):
-        p = np.asarray(cloud["points"], np.float32)
-        if cloud.get("values") is not None:
-            marker = dict(size=2, color=np.asarray(cloud["values"], np.float32), cmin=cloud["cmin"], cmax=cloud["cmax"],
-                          colorscale=cloud["colorscale"],
-                          colorbar=dict(title=dict(text=cloud["label"], side="right"), x=1.0, len=0.45, y=0.75,
-                                        thickness=14))
-            hover = dict(hovertemplate=f"{cloud['label']}: %{{marker.color:.3f}}<extra></extra>")
-        else:
-            marker = dict(size=2, color=[f"rgb({r},{g},{b})" for r, g, b in np.asarray(cloud["colors"], int)])
-            hover = dict(hoverinfo="skip")
-        traces.append(go.Scatter3d(x=p[:, 0], y=p[:, 1], z=p[:, 2], mode="markers", marker=marker,
-                                   name=cloud.get("name", "cloud"), visible="legendonly" if fragments else True,
-                                   **hover))
-    for fr in fragments or []:
-        p = np.asarray(fr["points"], np.float32).reshape(-1, 3)
-        traces.append(go.Scatter3d(x=p[:, 0], y=p[:, 1], z=p[:, 2], mode="markers", name=fr["name"],
-                                   marker=dict(size=2, color=fr["color"]), hoverinfo="name"))
-        c = fr.get("centres")
-        if c is not None and len(c):
-            c = np.asarray(c, np.float32)
-            traces.append(go.Scatter3d(x=c[:, 0], y=c[:, 1], z=c[:, 2], mode="lines", showlegend=False,
-                                       name=f"{fr['name']}: camera path", hoverinfo="name",
-                                       line=dict(color=fr["color"], width=4, dash="dash")))
+        traces.append(_cloud_trace(cloud, hidden=bool(fragments)))
+    traces += _fragment_traces(fragments or [])
     if path is not None and len(path["centres"]):
-        c = np.asarray(path["centres"], np.float32)
-        traces.append(go.Scatter3d(x=c[:, 0], y=c[:, 1], z=c[:, 2], mode="lines+markers", name="camera path",
-                                   line=dict(color="#ff7f0e", width=5), marker=dict(size=3, color="#ff7f0e"),
-                                   text=list(path.get("names", [])), hoverinfo="text"))
+        traces.append(_path_trace(path))
     fig = go.Figure(traces)
-    menus = []
-    if mesh_idx is not None:
-        both = [mesh_idx] if alt_idx is None else [mesh_idx, alt_idx]
-        menus.append(dict(type="buttons", direction="right", x=0.0, y=1.0, xanchor="left", yanchor="top",
-                          pad=dict(l=4, t=4), buttons=[
-                              dict(label=lab, method="restyle", args=[{"opacity": op}, both])
-                              for lab, op in (("CT translucent", 0.55), ("CT opaque", 1.0), ("CT faint", 0.15))]))
-        if alt_idx is not None:
-            menus.append(dict(type="buttons", direction="right", x=0.0, y=0.93, xanchor="left", yanchor="top",
-                              pad=dict(l=4, t=4), buttons=[
-                                  dict(label="CT: coverage", method="restyle",
-                                       args=[{"visible": [True, False]}, [mesh_idx, alt_idx]]),
-                                  dict(label="CT: signed error", method="restyle",
-                                       args=[{"visible": [False, True]}, [mesh_idx, alt_idx]])]))
+    menus = _ct_menus(0, 1 if mesh.get("alt_colors") is not None else None) if mesh is not None else []
     fig.update_layout(
         margin=dict(l=0, r=0, t=30, b=0), paper_bgcolor="white", updatemenus=menus,
         legend=dict(x=0.0, y=0.0, xanchor="left", yanchor="bottom", bgcolor="rgba(255,255,255,0.7)"),
@@ -208,12 +273,7 @@ def figure_3d(*, mesh=None, cloud=None, surface=None, path=None, title_units: st
                    zaxis_title=f"z ({title_units})"),
     )
     if frame is not None:
-        lo, hi = (np.asarray(a, np.float64) for a in frame[:2])
-        size = hi - lo
-        fig.update_layout(scene=dict(
-            xaxis_range=[float(lo[0]), float(hi[0])], yaxis_range=[float(lo[1]), float(hi[1])],
-            zaxis_range=[float(lo[2]), float(hi[2])], aspectmode="manual",
-            aspectratio=dict(zip("xyz", (float(v) for v in size / size.max())))))
+        _set_frame(fig, frame)
     return fig
 
 
