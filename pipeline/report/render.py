@@ -25,6 +25,16 @@ def _plt():
     return plt
 
 
+def _save_png(fig, path: str | os.PathLike) -> Path:
+    """Write ``fig`` to ``path`` as a PNG, atomically, and close it."""
+    import matplotlib.pyplot as plt
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return Path(path)
+
+
 def view_directions(points: np.ndarray, k: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """``k`` (view direction, screen-right) pairs from the principal axes of ``points``.
 
@@ -53,6 +63,63 @@ def _project(x: np.ndarray, d: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, n
     return np.stack([x @ r, x @ u], axis=1), x @ d
 
 
+def _mesh_layer(mesh: tuple[np.ndarray, np.ndarray, np.ndarray], d: np.ndarray, r: np.ndarray):
+    """((F,3,2) screen triangles, (F,) depths, (F,3) shaded RGB) and the (N,2) screen vertices of ``mesh``."""
+    v, f, rgb = mesh
+    xy, z = _project(v, d, r)
+    tri = v[f]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    nn = np.linalg.norm(n, axis=1)
+    shade = 0.35 + 0.65 * np.abs(n @ d) / np.where(nn > 0, nn, 1.0)  # two-sided Lambert
+    return (xy[f], z[f].mean(axis=1), np.clip(rgb[f].mean(axis=1) * shade[:, None], 0, 1)), xy
+
+
+def _point_layer(xy: np.ndarray, z: np.ndarray, rgb: np.ndarray, half_size: float):
+    """((P,4,2) screen squares of half-size ``half_size`` around the points, (P,) depths, (P,3) RGB)."""
+    h = half_size
+    sq = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
+    return xy[:, None, :] + sq[None], z, np.clip(rgb, 0, 1)
+
+
+def _painter_collection(layers: list[tuple[np.ndarray, np.ndarray, np.ndarray]]):
+    """One ``PolyCollection`` of every layer's polygons, sorted far to near (painter's algorithm)."""
+    from matplotlib.collections import PolyCollection
+
+    # pad triangles to 4 corners (repeat the last) so that all polygons share one array
+    P = np.concatenate([p if p.shape[1] == 4 else np.concatenate([p, p[:, -1:]], axis=1) for p, _, _ in layers])
+    Z = np.concatenate([z for _, z, _ in layers])
+    C = np.concatenate([c for _, _, c in layers])
+    order = np.argsort(-Z, kind="stable")  # far first
+    return PolyCollection(P[order], facecolors=C[order], edgecolors="none", antialiaseds=False)
+
+
+def _draw_path(ax, path_points: np.ndarray, d: np.ndarray, r: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+    """Draw the camera centres as a black line (a dot at the first); the screen box widened to them."""
+    cxy, _ = _project(np.asarray(path_points, np.float64), d, r)
+    ax.plot(cxy[:, 0], cxy[:, 1], "-", color="black", lw=1.5)
+    ax.plot(cxy[:1, 0], cxy[:1, 1], "o", color="black", ms=5)
+    return np.minimum(lo, cxy.min(axis=0)), np.maximum(hi, cxy.max(axis=0))
+
+
+def _frame_axes(ax, lo: np.ndarray, hi: np.ndarray, pad: float, title: str) -> None:
+    """Show the screen box [lo, hi] widened by ``pad``, at equal scale, without axes, under ``title``."""
+    ax.set_xlim(lo[0] - pad, hi[0] + pad)
+    ax.set_ylim(lo[1] - pad, hi[1] + pad)
+    ax.set_aspect("equal")
+    ax.set_axis_off()
+    ax.set_title(title, fontsize=10)
+
+
+def _add_colorbar(fig, colorbar: tuple[str, float, float, str]) -> None:
+    """A vertical colour bar of (colormap name, vmin, vmax, label) at the right of ``fig``."""
+    import matplotlib.cm as cm
+    from matplotlib.colors import Normalize
+
+    cmap, vmin, vmax, label = colorbar
+    cax = fig.add_axes([0.86, 0.15, 0.03, 0.7])
+    fig.colorbar(cm.ScalarMappable(norm=Normalize(vmin, vmax), cmap=cmap), cax=cax, label=label)
+
+
 def render_scene(
     path: str | os.PathLike,
     *,
@@ -77,72 +144,35 @@ def render_scene(
             instead of all of them, so that a few stray points do not shrink the view.
     """
     plt = _plt()
-    from matplotlib.collections import PolyCollection
-
     d, r = view
-    polys, depths, colours = [], [], []
-    all_xy = []
+    layers, all_xy = [], []
     if mesh is not None:
-        v, f, rgb = mesh
-        xy, z = _project(v, d, r)
-        tri = v[f]
-        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        nn = np.linalg.norm(n, axis=1)
-        shade = 0.35 + 0.65 * np.abs(n @ d) / np.where(nn > 0, nn, 1.0)
-        polys.append(xy[f])
-        depths.append(z[f].mean(axis=1))
-        colours.append(np.clip(rgb[f].mean(axis=1) * shade[:, None], 0, 1))
+        layer, xy = _mesh_layer(mesh, d, r)
+        layers.append(layer)
         all_xy.append(xy)
-    if points is not None and len(points[0]):
-        pts, prgb = points
-        xy, z = _project(pts, d, r)
-        if frame_quantile > 0 and len(xy) > 10:
-            all_xy.append(np.array(robust_frame(xy, quantile=frame_quantile)[:2]))
+    with_points = points is not None and len(points[0]) > 0
+    if with_points:
+        pxy, pz = _project(points[0], d, r)
+        if frame_quantile > 0 and len(pxy) > 10:
+            all_xy.append(np.array(robust_frame(pxy, quantile=frame_quantile)[:2]))
         else:
-            all_xy.append(xy)
+            all_xy.append(pxy)
     if not all_xy:
         raise ValueError("nothing to render")
     xy_all = np.concatenate(all_xy)
     lo, hi = xy_all.min(axis=0), xy_all.max(axis=0)
     span = float(max(hi[0] - lo[0], hi[1] - lo[1], 1e-9))
-    if points is not None and len(points[0]):
-        h = span / size_px * 1.6  # half-size of a point square: ~3 px
-        sq = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
-        polys.append(xy[:, None, :] + sq[None])
-        depths.append(z)
-        colours.append(np.clip(prgb, 0, 1))
-    # pad triangles to 4 corners (repeat the last) so that all polygons share one array
-    polys = [p if p.shape[1] == 4 else np.concatenate([p, p[:, -1:]], axis=1) for p in polys]
-    P = np.concatenate(polys)
-    Z = np.concatenate(depths)
-    C = np.concatenate(colours)
-    order = np.argsort(-Z, kind="stable")  # far first
+    if with_points:
+        layers.append(_point_layer(pxy, pz, points[1], span / size_px * 1.6))  # point squares of ~3 px
     fig = plt.figure(figsize=(size_px / 100, size_px / 100), dpi=100)
     ax = fig.add_axes([0.02, 0.02, 0.8 if colorbar else 0.96, 0.9])
-    ax.add_collection(PolyCollection(P[order], facecolors=C[order], edgecolors="none", antialiaseds=False))
+    ax.add_collection(_painter_collection(layers))
     if path_points is not None and len(path_points) > 1:
-        cxy, _ = _project(np.asarray(path_points, np.float64), d, r)
-        ax.plot(cxy[:, 0], cxy[:, 1], "-", color="black", lw=1.5)
-        ax.plot(cxy[:1, 0], cxy[:1, 1], "o", color="black", ms=5)
-        lo = np.minimum(lo, cxy.min(axis=0))
-        hi = np.maximum(hi, cxy.max(axis=0))
-    pad = 0.03 * span
-    ax.set_xlim(lo[0] - pad, hi[0] + pad)
-    ax.set_ylim(lo[1] - pad, hi[1] + pad)
-    ax.set_aspect("equal")
-    ax.set_axis_off()
-    ax.set_title(title, fontsize=10)
+        lo, hi = _draw_path(ax, path_points, d, r, lo, hi)
+    _frame_axes(ax, lo, hi, 0.03 * span, title)
     if colorbar:
-        import matplotlib.cm as cm
-        from matplotlib.colors import Normalize
-
-        cmap, vmin, vmax, label = colorbar
-        cax = fig.add_axes([0.86, 0.15, 0.03, 0.7])
-        fig.colorbar(cm.ScalarMappable(norm=Normalize(vmin, vmax), cmap=cmap), cax=cax, label=label)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
-    return Path(path)
+        _add_colorbar(fig, colorbar)
+    return _save_png(fig, path)
 
 
 def colormap_rgb(values: np.ndarray, cmap: str, vmin: float, vmax: float) -> np.ndarray:
@@ -167,10 +197,7 @@ def plot_histogram(path: str | os.PathLike, hist, *, xlabel: str, threshold: flo
     ax.set_ylabel("points")
     ax.set_title(f"{title}  (below range: {hist.counts[0]}, above range: {hist.counts[-1]})", fontsize=9)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
-    return Path(path)
+    return _save_png(fig, path)
 
 
 def plot_history(path: str | os.PathLike, history: list[dict]) -> Path | None:
@@ -193,7 +220,4 @@ def plot_history(path: str | os.PathLike, history: list[dict]) -> Path | None:
         axes[0, 0].annotate(name, (i, 1.0), xycoords=("data", "axes fraction"), fontsize=7, va="bottom")
     axes[-1, 0].set_xlabel("ICP step (all stages)")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
-    return Path(path)
+    return _save_png(fig, path)
