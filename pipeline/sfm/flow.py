@@ -147,6 +147,102 @@ def grid_corners(gray: np.ndarray, mask: np.ndarray, grid_px: int, min_eig: floa
     return pts, _cells(pts, grid_px, w)
 
 
+def _flow_engines(preset: str, finest_scale: int | None, refine_lk_px: int) -> tuple[cv2.DISOpticalFlow, dict | None]:
+    """(DIS flow object, Lucas-Kanade settings or None when ``refine_lk_px`` is 0) of :func:`track`."""
+    dis = dis_flow(preset)
+    if finest_scale is not None:
+        dis.setFinestScale(int(finest_scale))
+    lk = dict(winSize=(refine_lk_px, refine_lk_px), maxLevel=1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01)) if refine_lk_px > 0 else None
+    return dis, lk
+
+
+def _flow_pair(dis: cv2.DISOpticalFlow, a: np.ndarray, b: np.ndarray, pts: np.ndarray,
+               lk: dict | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points ``pts`` of frame ``a`` moved into frame ``b``: (end points (N, 2), forward-backward
+    error (N,) px, Lucas-Kanade status (N,) bool).
+
+    DIS flow both ways; with ``lk`` (the :func:`cv2.calcOpticalFlowPyrLK` settings) each end point is
+    refined by Lucas-Kanade started from the DIS flow, forwards and back.
+    """
+    fwd = dis.calc(a, b, None)
+    bwd = dis.calc(b, a, None)
+    q = pts + _sample(fwd, pts)
+    back = q + _sample(bwd, q)
+    st = np.ones(len(pts), bool)
+    if lk is not None and len(pts) and len(q):
+        q, st1, _ = cv2.calcOpticalFlowPyrLK(a, b, pts.reshape(-1, 1, 2), q.reshape(-1, 1, 2).astype(np.float32), **lk)
+        back = q + _sample(bwd, q.reshape(-1, 2)).reshape(-1, 1, 2)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, q, back.astype(np.float32), **lk)
+        q, back = q.reshape(-1, 2), back.reshape(-1, 2)
+        st = (st1.ravel() > 0) & (st2.ravel() > 0)
+    return q, np.linalg.norm(back - pts, axis=1), st
+
+
+def _pair_checks(a: np.ndarray, b: np.ndarray, mask_b: np.ndarray, pts: np.ndarray, q: np.ndarray, err: np.ndarray,
+                 st: np.ndarray, *, fb_max_px: float, overlap_fb_px: float, min_ncc: float, min_agreeing: float,
+                 min_survival: float, ncc_radius: int) -> tuple[np.ndarray, float, float]:
+    """(accepted (N,) bool, surviving fraction, median forward-backward error of the accepted) of
+    the points ``pts`` of ``a`` moved to ``q`` in ``b``.
+
+    A pair whose points mostly disagree (patch NCC) or do not survive does not show the same
+    surface twice: every one of its tracks ends.
+    """
+    # the overlap checks (patch agreement, survival) count the points that are consistent
+    # within overlap_fb_px, the threshold they were tuned with; a tighter fb_max_px then only
+    # drops less exact observations and cannot by itself end every track of a pair
+    ok = st & (err < max(fb_max_px, overlap_fb_px)) & _inside(mask_b, q) & np.all(np.isfinite(q), 1)
+    if ok.any():
+        idx = np.nonzero(ok)[0]
+        ncc = patch_ncc(a, pts[idx], b, q[idx], ncc_radius)
+        if np.mean(ncc >= min_ncc) < min_agreeing:
+            ok[:] = False
+        else:
+            ok[idx[ncc < min_ncc]] = False
+    if len(ok) and ok.mean() < min_survival:
+        ok[:] = False
+    survived = float(ok.mean()) if len(ok) else 0.0
+    ok &= err < fb_max_px
+    return ok, survived, float(np.median(err[ok])) if ok.any() else float("nan")
+
+
+class _Births:
+    """Issues track ids (they grow with time) and remembers the frame each track was born in."""
+
+    def __init__(self) -> None:
+        self.first_ids: list[int] = []  # per frame, the first id of the tracks born there
+        self.next_id = 0
+
+    def issue(self, n: int) -> np.ndarray:
+        """(n,) int64 ids of the tracks born in the next frame."""
+        ids = np.arange(self.next_id, self.next_id + n, dtype=np.int64)
+        self.first_ids.append(self.next_id)
+        self.next_id += n
+        return ids
+
+    def age(self, ids: np.ndarray, frame: int) -> np.ndarray:
+        """(N,) frames since each track of ``ids`` was born, at frame ``frame``."""
+        born = np.searchsorted(np.asarray(self.first_ids), ids, side="right") - 1
+        return frame - born
+
+
+def _one_per_cell(q: np.ndarray, qid: np.ndarray, grid_px: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(points, track ids, cell ids) with at most one tracked point per grid cell: older tracks
+    (smaller id) win, so long tracks live on where tracks converge."""
+    order = np.argsort(qid, kind="stable")
+    q, qid = q[order], qid[order]
+    cells = _cells(q, grid_px, w)
+    _, first = np.unique(cells, return_index=True)
+    first.sort()
+    return q[first], qid[first], cells[first]
+
+
+def _seed_free_cells(gray: np.ndarray, mask: np.ndarray, taken: np.ndarray, grid_px: int, min_eig: float) -> np.ndarray:
+    """(N, 2) best corners of the grid cells of ``gray`` that no tracked point holds (cell ids ``taken``)."""
+    new, new_cells = grid_corners(gray, mask, grid_px, min_eig)
+    return new[~np.isin(new_cells, taken)]
+
+
 def track(
     grays: list[np.ndarray],
     masks: list[np.ndarray],
@@ -185,70 +281,29 @@ def track(
     """
     if len(grays) != len(masks):
         raise ValueError("one mask per frame")
-    dis = dis_flow(preset)
-    if finest_scale is not None:
-        dis.setFinestScale(int(finest_scale))
-    lk = dict(winSize=(refine_lk_px, refine_lk_px), maxLevel=1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01))
+    dis, lk = _flow_engines(preset, finest_scale, refine_lk_px)
     out = FlowTracks()
     if not grays:
         return out
-    h, w = grays[0].shape
+    w = grays[0].shape[1]
+    births = _Births()
     pts, _ = grid_corners(np.ascontiguousarray(grays[0]), masks[0], grid_px, min_eig)
-    ids = np.arange(len(pts), dtype=np.int64)
-    first_ids = [0]  # per frame, the first id of the tracks born there (ids grow with time)
-    next_id = len(pts)
+    ids = births.issue(len(pts))
     out.keypoints.append(pts)
     out.track_ids.append(ids)
     for i in range(len(grays) - 1):
         a, b = np.ascontiguousarray(grays[i]), np.ascontiguousarray(grays[i + 1])
-        fwd = dis.calc(a, b, None)
-        bwd = dis.calc(b, a, None)
-        q = pts + _sample(fwd, pts)
-        back = q + _sample(bwd, q)
-        st = np.ones(len(pts), bool)
-        if refine_lk_px > 0 and len(pts) and len(q):
-            q, st1, _ = cv2.calcOpticalFlowPyrLK(a, b, pts.reshape(-1, 1, 2), q.reshape(-1, 1, 2).astype(np.float32), **lk)
-            back = q + _sample(bwd, q.reshape(-1, 2)).reshape(-1, 1, 2)
-            back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, q, back.astype(np.float32), **lk)
-            q, back = q.reshape(-1, 2), back.reshape(-1, 2)
-            st = (st1.ravel() > 0) & (st2.ravel() > 0)
-        err = np.linalg.norm(back - pts, axis=1)
-        # the overlap checks (patch agreement, survival) count the points that are consistent
-        # within overlap_fb_px, the threshold they were tuned with; a tighter fb_max_px then only
-        # drops less exact observations and cannot by itself end every track of a pair
-        ok = st & (err < max(fb_max_px, overlap_fb_px)) & _inside(masks[i + 1], q) & np.all(np.isfinite(q), 1)
-        if ok.any():
-            idx = np.nonzero(ok)[0]
-            ncc = patch_ncc(a, pts[idx], b, q[idx], ncc_radius)
-            if np.mean(ncc >= min_ncc) < min_agreeing:
-                ok[:] = False
-            else:
-                ok[idx[ncc < min_ncc]] = False
-        if len(ok) and ok.mean() < min_survival:
-            ok[:] = False
-        out.survived.append(float(ok.mean()) if len(ok) else 0.0)
-        ok &= err < fb_max_px
-        out.fb_error_px.append(float(np.median(err[ok])) if ok.any() else float("nan"))
+        q, err, st = _flow_pair(dis, a, b, pts, lk)
+        ok, survived, fb_error_px = _pair_checks(
+            a, b, masks[i + 1], pts, q, err, st, fb_max_px=fb_max_px, overlap_fb_px=overlap_fb_px, min_ncc=min_ncc,
+            min_agreeing=min_agreeing, min_survival=min_survival, ncc_radius=ncc_radius)
+        out.survived.append(survived)
+        out.fb_error_px.append(fb_error_px)
         if max_track_frames > 0:  # end a track after max_track_frames frames (flow drift adds up)
-            born = np.searchsorted(np.asarray(first_ids), ids, side="right") - 1
-            ok &= (i + 1 - born) < max_track_frames
-        q, qid = q[ok], ids[ok]
-        # one point per cell: older tracks (smaller id) win, so long tracks live on
-        order = np.argsort(qid, kind="stable")
-        q, qid = q[order], qid[order]
-        cells = _cells(q, grid_px, w)
-        _, first = np.unique(cells, return_index=True)
-        first.sort()
-        q, qid, cells = q[first], qid[first], cells[first]
-        new, new_cells = grid_corners(b, masks[i + 1], grid_px, min_eig)
-        fresh = ~np.isin(new_cells, cells)
-        new = new[fresh]
-        new_ids = np.arange(next_id, next_id + len(new), dtype=np.int64)
-        first_ids.append(next_id)  # ids of tracks born in frame i + 1 start here
-        next_id += len(new)
-        pts = np.concatenate([q, new]).astype(np.float32)
-        ids = np.concatenate([qid, new_ids])
+            ok &= births.age(ids, i + 1) < max_track_frames
+        q, qid, cells = _one_per_cell(q[ok], ids[ok], grid_px, w)
+        new = _seed_free_cells(b, masks[i + 1], cells, grid_px, min_eig)
+        pts, ids = np.concatenate([q, new]).astype(np.float32), np.concatenate([qid, births.issue(len(new))])
         out.keypoints.append(pts)
         out.track_ids.append(ids)
     return out
