@@ -38,6 +38,7 @@ from pipeline.report.stats import (
     path_length,
     robust_frame,
 )
+from pipeline.sampling import subsample_indices
 
 log = get_logger(__name__)
 
@@ -122,12 +123,6 @@ def _rotate_normals(T: np.ndarray, normals: np.ndarray | None) -> np.ndarray | N
     n = normals @ T[:3, :3].T
     norm = np.linalg.norm(n, axis=1, keepdims=True)
     return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
-
-
-def _subsample(n: int, k: int, seed: int) -> np.ndarray:
-    if n <= k:
-        return np.arange(n)
-    return np.sort(np.random.default_rng(seed).choice(n, size=k, replace=False))
 
 
 # ---------------------------------------------------------------------------------------------- writers
@@ -308,7 +303,7 @@ def _ct_fragments(cfg, reg: dict, reg_dir: Path | None, run_dirs, V, F, N, tree,
         row["cloud_to_ct"] = {k: dm[k] for k in ("median_mm", "rms_mm", "p95_mm", "inlier_fraction")}
         all_pts.append(pts)
         all_signed.append(signed)
-        sub = _subsample(len(pts), per, fid)
+        sub = subsample_indices(len(pts), per, fid)
         figs.append(dict(points=pts[sub], color=fragment_colour(fid), centres=cams,
                          name=f"fragment {fid}: {e.get('frames')} frames, scale {e['scale']:.3g}"))
     merged = None
@@ -604,7 +599,7 @@ def _ct_pngs(cfg, out_dir: Path, V, F, al: _Aligned, maps: _ErrorMaps, history: 
     pts, path_ct = al.pts, al.path
     pngs: list[tuple[Path, str]] = []
     vp, fp, valp = decimate(V, F, cfg.png_max_faces, {"cov": maps.coverage})
-    sub = _subsample(len(pts), cfg.png_max_points, 0)
+    sub = subsample_indices(len(pts), cfg.png_max_points, 0)
     views = R.view_directions(V, cfg.png_views)
     pngs.append((R.plot_histogram(out_dir / "histogram.png", maps.hist, xlabel="signed distance to CT (mm)",
                                   threshold=cfg.inlier_threshold_mm, title="cloud to CT"), "signed distance histogram"))
@@ -634,7 +629,7 @@ def _ct_figure_3d(cfg, V, F, surf_data: PlyData | None, centres, names, al: _Ali
     crange = maps.crange
     pts = al.pts
     vh, fh_, valh = decimate(V, F, cfg.html_max_faces, {"cov": maps.coverage, "err_rgb": _rgb8(maps.err_rgb)})
-    subh = _subsample(len(pts), cfg.html_max_points, 0)
+    subh = subsample_indices(len(pts), cfg.html_max_points, 0)
     surf_fig = None
     if al.surf_pts is not None:
         sv, sf, sval = decimate(al.surf_pts, surf_data.faces, cfg.html_max_faces // 2, {"d": maps.surf_signed})
@@ -799,7 +794,7 @@ def _reconstruction_pngs(cfg, out_dir: Path, cloud_data: PlyData, surf_data: Ply
     pngs: list[tuple[Path, str]] = []
     pngs.append((R.plot_histogram(out_dir / "histogram.png", q.hist, xlabel=q.name, title="reconstruction"),
                  f"histogram of {q.name}"))
-    sub = _subsample(len(pts), cfg.png_max_points, 0)
+    sub = subsample_indices(len(pts), cfg.png_max_points, 0)
     views = R.view_directions(pts, cfg.png_views)
     for i, view in enumerate(views):
         pngs.append((R.render_scene(out_dir / f"cloud_view{i}.png", view=view, points=(pts[sub], rgb[sub]),
@@ -822,7 +817,7 @@ def _reconstruction_page(cfg, cloud_data: PlyData, surf_data: PlyData | None, ce
     from pipeline.report import html as H
 
     pts, path_pts = al.pts, al.path
-    subh = _subsample(len(pts), cfg.html_max_points, 0)
+    subh = subsample_indices(len(pts), cfg.html_max_points, 0)
     surf_fig = None
     if surf_data is not None:
         sv, sf, sc = decimate(al.surf_pts, surf_data.faces, cfg.html_max_faces,
