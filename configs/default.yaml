@@ -682,6 +682,13 @@ register:
   # With camera centres: the best pose's fit score (residual kernel x visible fraction) must
   # beat the best distinct alternative (polished by the same refinement) by this fraction.
   assess_min_margin: 0.05
+  # An alternative within the margin counts against it only when it lies in a minimum of its
+  # own: the fit score on the way to it dips below the lower of the two by at least this
+  # fraction. Without such a barrier it lies on the slope of the pose's own minimum, which the
+  # predicted error judges.
+  assess_barrier_fraction: 0.005
+  # Step (RMS over the points, CT mm) of that walk towards the alternative.
+  assess_barrier_step_mm: 0.5
   # Best distinct alternatives polished by the refinement before the margin is taken.
   assess_polish_alternatives: 3
   # With camera centres: the refinement keeps the scale within this factor of its start's.

@@ -9,8 +9,9 @@
   path between consecutive cameras free, and the inliers visible, i.e. for each a camera
   whose ray reaches it without crossing a wall first.
 * **A margin against the best distinct alternative** of the search (a pose more than
-  ``assess_distinct_mm`` away, RMS over the cloud): its fit score (inlier fraction x visible
-  fraction) must be at least ``min_margin`` lower. Nothing later resets this.
+  ``assess_distinct_mm`` away, RMS over the cloud, in a minimum of its own: a barrier of the fit
+  lies between them, :func:`on_the_flank`): its fit score (inlier fraction x visible fraction)
+  must be at least ``min_margin`` lower. Nothing later resets this.
 * **A minimum of the fit.** A refinement from the pose must leave it where it is (within
   ``assess_stationary_mm``): residuals can look right on a pose a degree or two off.
 * **Observability.** The smallest/largest eigenvalue of the normalised 7x7 point-to-plane
@@ -247,6 +248,42 @@ def _observability_terms(X_mm: np.ndarray, normals: np.ndarray, closest_mm: np.n
                 predicted_error_mm=predicted_error_mm(X_mm, normals, deformation, cfg.assess_deformation_correlation_mm))
 
 
+def on_the_flank(points: np.ndarray, T: np.ndarray, T_alt: np.ndarray, target, cfg, noise_cloud: float, *,
+                 threads: int | None = None) -> bool:
+    """Whether ``T_alt`` lies on the slope of ``T``'s own minimum rather than in a minimum of its
+    own: the residual kernel of the fit, walked from ``T`` to ``T_alt`` in steps of at most
+    ``assess_barrier_step_mm`` (RMS over the points; rotation, log-scale and translation of the
+    similarity between them interpolated about the cloud's centroid), never dips below the lower
+    end by ``assess_barrier_fraction``. An ICP started a ring over stops in the next minimum, behind
+    a barrier; one started on a shallow slope stops where its tolerances say, on the way back:
+    the first is an ambiguity, the second is not (a shallow slope is a weak direction, which
+    the predicted error judges)."""
+    from scipy.spatial.transform import Rotation
+
+    P = np.asarray(points, np.float64)
+    ref = P[:: max(1, len(P) // 256)]
+
+    def kernel(Tq):
+        return fit_terms(P, Tq, target, cfg, noise_cloud, threads=threads, observability=False)["fit_score"]
+
+    D = T_alt @ np.linalg.inv(T)  # CT frame: T_alt = D T
+    s = float(np.cbrt(np.linalg.det(D[:3, :3])))
+    w = Rotation.from_matrix(D[:3, :3] / s).as_rotvec()
+    c = sv.apply(T, ref).mean(axis=0)
+    t = sv.apply(D, c[None])[0] - c
+    dist = float(np.sqrt(np.mean(np.sum((sv.apply(T_alt, ref) - sv.apply(T, ref)) ** 2, axis=1))))
+    n = int(np.ceil(dist / cfg.assess_barrier_step_mm))
+    floor = min(kernel(T), kernel(T_alt)) * (1.0 - cfg.assess_barrier_fraction)
+    for a in np.arange(1, n) / n:
+        A = s ** a * sv.rodrigues(w * a)
+        Da = np.eye(4)
+        Da[:3, :3] = A
+        Da[:3, 3] = c + a * t - A @ c
+        if kernel(Da @ T) < floor:
+            return False
+    return True
+
+
 def assess_pose(points: np.ndarray, T: np.ndarray, target, cfg, *, space=None, cameras=None,
                 alternatives: list[np.ndarray] = (), converged: bool = True, reason: str = "converged",
                 noise_cloud: float | None = None, threads: int | None = None) -> Assessment:
@@ -301,13 +338,16 @@ def assess_pose(points: np.ndarray, T: np.ndarray, target, cfg, *, space=None, c
         if moved > cfg.assess_stationary_mm:
             fail("stationary", f"not at a minimum of the fit: a refinement moves it by {moved:.2g} mm "
                                f"(> {cfg.assess_stationary_mm:g})")
-    margin = 1.0
+    margin, flank = 1.0, 0
     for Ta in alternatives:
         d = sv.apply(Ta, ref) - sv.apply(T, ref)
         if np.sqrt(np.mean(np.sum(d * d, axis=1))) <= cfg.assess_distinct_mm:
             continue
         fa = fit_terms(P, Ta, target, cfg, noise_cloud, space=space, cameras=cameras, threads=threads, observability=False)
         m = (f["fit_score"] - fa["fit_score"]) / max(f["fit_score"], fa["fit_score"], 1e-300)
+        if m < cfg.assess_min_margin and on_the_flank(P, T, Ta, target, cfg, noise_cloud, threads=threads):
+            flank += 1  # not a minimum of its own: how far along its slope the pose may lie is the predicted error's
+            continue
         margin = min(margin, float(m))
     if margin < cfg.assess_min_margin:
         fail("margin", f"ambiguous: a pose more than {cfg.assess_distinct_mm:g} mm away fits within {max(margin, 0):.0%} of the best")
@@ -328,5 +368,5 @@ def assess_pose(points: np.ndarray, T: np.ndarray, target, cfg, *, space=None, c
         inlier_fraction=f["inlier_fraction"], inlier_threshold_mm=f["threshold_mm"], rms_mm=f["rms_mm"],
         expected_rms_mm=f["expected_rms_mm"], cloud_noise_mm=f["noise_mm"], visible_fraction=f["visible_fraction"],
         cameras_in_lumen=f["cameras_in_lumen"], eig_ratio=f["eig_ratio"], margin=margin, predicted_error_mm=f["predicted_error_mm"], relative_rms=f["relative_rms"],
-        checks={"free_space_tested": space is not None and cameras is not None}, failures=failures,
+        checks={"free_space_tested": space is not None and cameras is not None, "flank_alternatives": flank}, failures=failures,
     )

@@ -200,6 +200,15 @@ class RegisterConfig:
     """With camera centres: the best pose's fit score (residual kernel x visible fraction) must
     beat the best distinct alternative (polished by the same refinement) by this fraction."""
 
+    assess_barrier_fraction: float = 0.005
+    """An alternative within the margin counts against it only when it lies in a minimum of its
+    own: the fit score on the way to it dips below the lower of the two by at least this
+    fraction. Without such a barrier it lies on the slope of the pose's own minimum, which the
+    predicted error judges."""
+
+    assess_barrier_step_mm: float = 0.5
+    """Step (RMS over the points, CT mm) of that walk towards the alternative."""
+
     assess_polish_alternatives: int = 3
     """Best distinct alternatives polished by the refinement before the margin is taken."""
 

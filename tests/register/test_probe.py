@@ -13,7 +13,7 @@ import pytest
 
 from pipeline.register import solvers as sv
 from pipeline.register.api import _probe, register_points
-from pipeline.register.assess import assess_pose, cloud_noise, deformation_estimate_mm, fit_terms
+from pipeline.register.assess import assess_pose, cloud_noise, deformation_estimate_mm, fit_terms, on_the_flank
 from pipeline.register.config import RegisterConfig
 from pipeline.register.icp import fine_options, run_icp
 from pipeline.register.matching import Target
@@ -80,6 +80,27 @@ def test_registration_of_the_ringed_view_is_no_false_success(ringed):
         reg = register_points(v.points, target.tree, V, F, cfg, target=target, **kw)
         err = registration_errors_mm(reg.T_ct_from_cloud, v)[0]
         assert not reg.success or err <= 0.5, (list(kw), err)
+
+
+def test_a_minimum_one_ring_over_is_behind_a_barrier_a_slope_is_not(ringed):
+    """The margin's distinct alternatives: the minimum one ring over (an ICP from 4 mm down the
+    lumen) lies behind a barrier of the fit; a pose 1.5 mm up the slope of the truth's own
+    minimum (no refinement) does not, and neither does the truth seen from there."""
+    V, F, target, v = ringed
+    cfg = RegisterConfig(threads=2)
+    noise = cloud_noise(v.points)
+    T_min = run_icp(v.points, target, v.T_ct_from_cloud, fine_options(cfg, v.T_ct_from_cloud, 2)).T
+    T_ring = _slid(v, target, cfg, 4.0)
+    assert rms_displacement_mm(T_ring, T_min, v.points) > 2.0
+    assert not on_the_flank(v.points, T_min, T_ring, target, cfg, noise, threads=2)
+    assert not on_the_flank(v.points, T_ring, T_min, target, cfg, noise, threads=2)
+    f = fit_terms(v.points, T_min, target, cfg, noise)
+    inl = f["inliers"]
+    E, c, r = weak_directions(sv.apply(T_min, v.points[inl]), target.face_normals[f["faces"][inl]], 1)
+    T_up = step_along(T_min, E[:, 0], 1.5, c, r, v.points[:: max(1, len(v.points) // 256)])
+    assert fit_terms(v.points, T_up, target, cfg, noise)["fit_score"] < f["fit_score"]
+    assert on_the_flank(v.points, T_min, T_up, target, cfg, noise, threads=2)
+    assert on_the_flank(v.points, T_up, T_min, target, cfg, noise, threads=2)
 
 
 def test_deformation_estimate_follows_the_residuals():
