@@ -22,6 +22,7 @@ from pipeline.register.freespace import FreeSpace
 from pipeline.register.icp import IcpOptions, fine_options, run_icp
 from pipeline.register.probe import ProbeResult, probe_weak_modes
 from pipeline.register.search import Prior, bare_search, camera_search
+from pipeline.sampling import subsample_indices
 
 log = get_logger(__name__)
 
@@ -118,12 +119,6 @@ def landmark_transform(cloud_landmarks: np.ndarray, ct_landmarks: np.ndarray, wi
     return sv.umeyama(a, b, with_scale=with_scale)
 
 
-def _subsample(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
-    if k <= 0 or k >= n:
-        return np.arange(n)
-    return np.sort(rng.choice(n, size=k, replace=False))
-
-
 def _fine_then_full(P: np.ndarray, target: mt.Target, T_start: np.ndarray, fine_opts: IcpOptions,
                     cfg: RegisterConfig, rng: np.random.Generator, *, hints_all: np.ndarray | None = None):
     """Robust ICP on a subsample of ``P`` from ``T_start``, then ``cfg.full_iterations`` on all of
@@ -133,7 +128,7 @@ def _fine_then_full(P: np.ndarray, target: mt.Target, T_start: np.ndarray, fine_
     starts the subsample cold. Returns ``(last IcpResult, history, iterations, converged, reason,
     subsample indices)``.
     """
-    idx_f = _subsample(len(P), cfg.fine_points, rng)
+    idx_f = subsample_indices(len(P), cfg.fine_points, rng)
     fine = run_icp(P[idx_f], target, T_start, fine_opts, hints=None if hints_all is None else hints_all[idx_f])
     history = list(fine.history)
     iterations, converged, reason = fine.iterations, fine.converged, fine.reason
@@ -230,7 +225,7 @@ def _register_bare(P: np.ndarray, target: mt.Target, cfg: RegisterConfig, *, T_i
     cloud_radius = float(np.sqrt(np.mean(np.sum((P - centre) ** 2, axis=1))))
 
     refine_opts = _refine_options(cfg, threads)
-    idx_ref = _subsample(len(P), cfg.refine_points, rng)
+    idx_ref = subsample_indices(len(P), cfg.refine_points, rng)
     P_ref = P[idx_ref]
     if T_init is None:
         best, margin, n_candidates = _bare_starts(P, P_ref, target, cfg, refine_opts, cloud_radius,
@@ -284,7 +279,7 @@ def _bare_starts(P: np.ndarray, P_ref: np.ndarray, target: mt.Target, cfg: Regis
     candidates)``; fills ``timings`` 'init', 'coarse', 'refine'."""
     margin = 1.0
     t0 = time.perf_counter()
-    idx_c = _subsample(len(P), cfg.coarse_points, rng)
+    idx_c = subsample_indices(len(P), cfg.coarse_points, rng)
     Ts, s_nom = ini.candidate_transforms(
         P[idx_c], target, positions=cfg.positions, roll_samples=cfg.roll_samples,
         so3=cfg.so3_samples, scale_factors=list(cfg.scale_factors), seed=cfg.seed,
@@ -302,7 +297,7 @@ def _bare_starts(P: np.ndarray, P_ref: np.ndarray, target: mt.Target, cfg: Regis
     )
     order = np.argsort(scores)[: cfg.coarse_keep]
     Ts, s_nom = Ts[order], s_nom[order]
-    idx_c2 = _subsample(len(P), cfg.coarse2_points, rng)
+    idx_c2 = subsample_indices(len(P), cfg.coarse2_points, rng)
     Ts, scores = ini.batched_coarse_icp(
         P[idx_c2], target, Ts, s_nom, iterations=cfg.coarse2_iterations,
         trim_fraction=cfg.trim_fraction, with_scale=cfg.estimate_scale, threads=threads,
@@ -462,7 +457,7 @@ def _register_with_cameras(P, C, target, vertices, faces, cfg: RegisterConfig, *
     # refine every distinct start a little, rank by the assessment's fit score
     t0 = time.perf_counter()
     noise = cloud_noise(P, seed=cfg.seed)
-    idx_ref = _subsample(len(P), cfg.refine_points, rng)
+    idx_ref = subsample_indices(len(P), cfg.refine_points, rng)
     P_ref = P[idx_ref]
     refined = []
     for T in starts:
