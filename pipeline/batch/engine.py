@@ -235,6 +235,81 @@ def _result_from(case: str, stage: str, data: dict) -> TaskResult:
     return TaskResult(**{k: v for k, v in data.items() if k in keys})
 
 
+def _cohort_folder(out_dir: str | os.PathLike) -> Path:
+    """The cohort folder, resolved and created (one line naming it when it cannot be)."""
+    out = Path(out_dir).resolve()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"cannot create the cohort folder {out}: {exc.strerror or exc}; choose a writable --out") from None
+    return out
+
+
+def _event_handler(tracker: _Tracker, on_event: Callable[[dict], None] | None) -> Callable[[Any], None]:
+    """The subscriber of the workers' events: feeds the tracker, then ``on_event`` with the bare message."""
+
+    def handler(event: Any) -> None:
+        tracker.on_event(event)
+        if on_event is not None:
+            msg = event[1] if isinstance(event, tuple) else event
+            on_event(msg)
+
+    return handler
+
+
+def _submit(cl, cohort: Cohort, stages: dict[str, list[str]], out: Path, opts: BatchOptions,
+            token: str) -> dict[Any, tuple[str, str]]:
+    """One task per (case, stage), each case's stages chained (a task gets its predecessor's result)."""
+    futures: dict[Any, tuple[str, str]] = {}
+    for case in cohort.cases:
+        prev = None
+        for stage in stages[case.name]:
+            f = cl.submit(stage_task, case, stage, str(out / case.name), prev, opts.lock_wait,
+                          key=f"{stage}-{case.name}-{token}", retries=opts.retries)
+            futures[f] = (case.name, stage)
+            prev = f
+    return futures
+
+
+def _task_result(f, case: str, stage: str) -> TaskResult:
+    """What a finished future did: its task's own result, or ``crashed`` with the exception."""
+    if f.status == "finished":
+        return _result_from(case, stage, f.result())
+    exc = f.exception()  # crashed through every retry (or an upstream crash propagated)
+    return TaskResult(case, stage, "crashed", error=f"{type(exc).__name__}: {exc}")
+
+
+def _wait_all(futures: dict[Any, tuple[str, str]], tracker: _Tracker, on_update: Callable[[_Tracker], None] | None,
+              dask_wait: Callable) -> None:
+    """Record each task in ``tracker`` as it finishes (``on_update`` every ~0.5 s); on any exception,
+    Ctrl-C included, cancel the tasks still pending."""
+    pending = set(futures)
+    try:
+        while pending:
+            try:
+                done, pending = dask_wait(list(pending), timeout=0.5, return_when="FIRST_COMPLETED")
+            except TimeoutError:
+                done = set()
+            pending = set(pending)
+            for f in done:
+                tracker.finish(_task_result(f, *futures[f]))
+            if on_update is not None:
+                on_update(tracker)
+    except BaseException:
+        for f in pending:
+            f.cancel()
+        raise
+
+
+def _case_status(tracker: _Tracker) -> dict[str, str]:
+    """Per case: ``ok`` when each of its stages ran or was up to date, else ``failed``."""
+    status = {}
+    for c in tracker.cases:
+        st = [tracker.results[(c, s)].status for s in tracker.stages[c]]
+        status[c] = "ok" if all(s in ("ran", "skipped") for s in st) else "failed"
+    return status
+
+
 def run_batch(cohort: Cohort, out_dir: str | os.PathLike, opts: BatchOptions | None = None, *,
               on_update: Callable[[_Tracker], None] | None = None,
               on_event: Callable[[dict], None] | None = None,
@@ -256,11 +331,7 @@ def run_batch(cohort: Cohort, out_dir: str | os.PathLike, opts: BatchOptions | N
     from pipeline.runfolder import lock_run_folder
 
     opts = opts or BatchOptions()
-    out = Path(out_dir).resolve()
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError(f"cannot create the cohort folder {out}: {exc.strerror or exc}; choose a writable --out") from None
+    out = _cohort_folder(out_dir)
     stages = {c.name: case_stages(c) for c in cohort.cases}
     names = [c.name for c in cohort.cases]
     tracker = _Tracker(names, stages)
@@ -275,52 +346,14 @@ def run_batch(cohort: Cohort, out_dir: str | os.PathLike, opts: BatchOptions | N
                  sum(map(len, stages.values())), n_workers, info.get("address", "?"), dashboard or "off")
         if on_ready is not None:
             on_ready(dashboard)
-
-        def handler(event: Any) -> None:
-            tracker.on_event(event)
-            if on_event is not None:
-                msg = event[1] if isinstance(event, tuple) else event
-                on_event(msg)
-
-        cl.subscribe_topic(TOPIC, handler)
+        cl.subscribe_topic(TOPIC, _event_handler(tracker, on_event))
         t0 = time.time()
-        futures: dict[Any, tuple[str, str]] = {}
-        for case in cohort.cases:
-            prev = None
-            for stage in stages[case.name]:
-                f = cl.submit(stage_task, case, stage, str(out / case.name), prev, opts.lock_wait,
-                              key=f"{stage}-{case.name}-{token}", retries=opts.retries)
-                futures[f] = (case.name, stage)
-                prev = f
-        pending = set(futures)
+        futures = _submit(cl, cohort, stages, out, opts, token)
         try:
-            while pending:
-                try:
-                    done, pending = dask_wait(list(pending), timeout=0.5, return_when="FIRST_COMPLETED")
-                except TimeoutError:
-                    done = set()
-                pending = set(pending)
-                for f in done:
-                    case, stage = futures[f]
-                    if f.status == "finished":
-                        res = _result_from(case, stage, f.result())
-                    else:  # crashed through every retry (or an upstream crash propagated)
-                        exc = f.exception()
-                        res = TaskResult(case, stage, "crashed", error=f"{type(exc).__name__}: {exc}")
-                    tracker.finish(res)
-                if on_update is not None:
-                    on_update(tracker)
-        except BaseException:
-            for f in pending:
-                f.cancel()
-            raise
+            _wait_all(futures, tracker, on_update, dask_wait)
         finally:
             with contextlib.suppress(Exception):
                 cl.unsubscribe_topic(TOPIC)
         wall = time.time() - t0
-    status = {}
-    for c in names:
-        st = [tracker.results[(c, s)].status for s in stages[c]]
-        status[c] = "ok" if all(s in ("ran", "skipped") for s in st) else "failed"
     return BatchResult(out, names, stages, dict(tracker.results), wall, n_workers,
-                       opts.scheduler or "embedded LocalCluster", dashboard, status)
+                       opts.scheduler or "embedded LocalCluster", dashboard, _case_status(tracker))
