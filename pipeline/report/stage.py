@@ -779,6 +779,13 @@ def _reconstruction_metrics(cloud_data: PlyData, surf_data: PlyData | None, cent
     return metrics
 
 
+def _decimated_surface(al: _Aligned, surf_data: PlyData, max_faces: int):
+    """(vertices, faces, per-vertex 0-255 colours or None) of the aligned surface decimated to ``max_faces``."""
+    sv, sf, sc = decimate(al.surf_pts, surf_data.faces, max_faces,
+                          {"c": surf_data.colors} if surf_data.colors is not None else None)
+    return sv, sf, sc.get("c")
+
+
 def _reconstruction_pngs(cfg, out_dir: Path, cloud_data: PlyData, surf_data: PlyData | None, al: _Aligned,
                          q: _Quantity) -> list[tuple[Path, str]]:
     """Render the reconstruction-only PNGs: histogram, cloud and surface per view."""
@@ -796,14 +803,14 @@ def _reconstruction_pngs(cfg, out_dir: Path, cloud_data: PlyData, surf_data: Ply
                  f"histogram of {q.name}"))
     sub = subsample_indices(len(pts), cfg.png_max_points, 0)
     views = R.view_directions(pts, cfg.png_views)
+    if surf_data is not None:  # the same decimated surface in every view
+        sv, sf, sc = _decimated_surface(al, surf_data, cfg.png_max_faces)
+        srgb = sc.astype(np.float64) / 255.0 if sc is not None else np.full((len(sv), 3), 0.78)
     for i, view in enumerate(views):
         pngs.append((R.render_scene(out_dir / f"cloud_view{i}.png", view=view, points=(pts[sub], rgb[sub]),
                                     path_points=path_pts, colorbar=colour_label, title=f"cloud, view {i}",
                                     size_px=cfg.png_size_px, frame_quantile=0.005), f"cloud, view {i}"))
         if surf_data is not None:
-            sv, sf, sc = decimate(al.surf_pts, surf_data.faces, cfg.png_max_faces,
-                                  {"c": surf_data.colors} if surf_data.colors is not None else None)
-            srgb = sc["c"].astype(np.float64) / 255.0 if "c" in sc else np.full((len(sv), 3), 0.78)
             pngs.append((R.render_scene(out_dir / f"surface_view{i}.png", view=view, mesh=(sv, sf, srgb),
                                         path_points=path_pts, title=f"surface, view {i}", size_px=cfg.png_size_px),
                          f"surface, view {i}"))
@@ -820,9 +827,8 @@ def _reconstruction_page(cfg, cloud_data: PlyData, surf_data: PlyData | None, ce
     subh = subsample_indices(len(pts), cfg.html_max_points, 0)
     surf_fig = None
     if surf_data is not None:
-        sv, sf, sc = decimate(al.surf_pts, surf_data.faces, cfg.html_max_faces,
-                              {"c": surf_data.colors} if surf_data.colors is not None else None)
-        surf_fig = dict(vertices=sv, faces=sf, colors=sc.get("c"), label="surface")
+        sv, sf, sc = _decimated_surface(al, surf_data, cfg.html_max_faces)
+        surf_fig = dict(vertices=sv, faces=sf, colors=sc, label="surface")
     cloud_fig = dict(points=pts[subh], name=f"cloud ({len(subh)} of {len(pts)} points)")
     if cloud_data.colors is not None:
         cloud_fig["colors"] = cloud_data.colors[subh]
