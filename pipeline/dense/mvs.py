@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -306,6 +307,103 @@ def depth_normals(depth: torch.Tensor, Kinv: torch.Tensor, pix: torch.Tensor) ->
     return torch.where(good[..., None], n, torch.zeros_like(n))
 
 
+class _Cameras(NamedTuple):
+    """Per view, the float32 intrinsics and poses the fusion projects with."""
+
+    K: list[torch.Tensor]
+    Kinv: list[torch.Tensor]
+    T: list[torch.Tensor]
+    """cam_from_world, (4, 4)."""
+    Tinv: list[torch.Tensor]
+    """world_from_cam, (4, 4)."""
+
+
+def _cameras(views: list[View], device) -> _Cameras:
+    """The :class:`_Cameras` of ``views``, on ``device``."""
+    f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(device)  # noqa: E731
+    K = [f32(v.K) for v in views]
+    Kinv = [f32(np.linalg.inv(v.K)) for v in views]
+    T = [f32(v.cam_from_world) for v in views]
+    Tinv = [f32(np.linalg.inv(v.cam_from_world)) for v in views]
+    return _Cameras(K, Kinv, T, Tinv)
+
+
+def _confirmations(r: int, neighbours_r: list[int], Xw: torch.Tensor, p: torch.Tensor, d_r: torch.Tensor, depths,
+                   cams: _Cameras, shape: tuple[int, int], max_reproj_px: float,
+                   max_rel_depth: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """How the depth maps of ``neighbours_r`` confirm the world points ``Xw`` (3, M) of view ``r``.
+
+    ``p`` (3, M) are their pixels and ``d_r`` (M,) their depths. Returns the sum of the own point
+    and the confirming back-projections (3, M), their count (M,) and the cosine of the widest
+    angle between the own ray and a confirming view's ray (M,).
+    """
+    h, w = shape
+    K, Kinv, T, Tinv = cams
+    acc = Xw.clone()
+    cnt = torch.ones_like(d_r)
+    ray_r = Xw - Tinv[r][:3, 3:]
+    ray_r = ray_r / ray_r.norm(dim=0, keepdim=True).clamp_min(1e-12)
+    min_cos = torch.ones_like(d_r)
+    # world -> camera r, for the back-projections of the neighbours
+    for n in neighbours_r:
+        xn = K[n] @ (T[n][:3, :3] @ Xw + T[n][:3, 3:])
+        zn = xn[2]
+        un = xn[0] / zn.clamp_min(1e-9)
+        vn = xn[1] / zn.clamp_min(1e-9)
+        grid = torch.stack([un * (2.0 / w) - 1, vn * (2.0 / h) - 1], -1).view(1, 1, -1, 2)
+        dn = F.grid_sample(depths[n][None, None], grid, mode="nearest", padding_mode="zeros", align_corners=False).view(-1)
+        Xw2 = Tinv[n][:3, :3] @ ((Kinv[n] @ torch.stack([un, vn, torch.ones_like(un)])) * dn) + Tinv[n][:3, 3:]
+        xr2 = K[r] @ (T[r][:3, :3] @ Xw2 + T[r][:3, 3:])
+        zr2 = xr2[2]
+        zc = zr2.clamp_min(1e-9)
+        err2 = (xr2[0] / zc - p[0]) ** 2 + (xr2[1] / zc - p[1]) ** 2
+        good = (zn > 0) & (dn > 0) & (err2 < max_reproj_px**2) & ((zr2 - d_r).abs() < max_rel_depth * d_r)
+        acc += Xw2 * good
+        cnt += good
+        ray_n = Xw - Tinv[n][:3, 3:]
+        cosang = (ray_r * ray_n).sum(0) / ray_n.norm(dim=0).clamp_min(1e-12)
+        min_cos = torch.where(good, torch.minimum(min_cos, cosang), min_cos)
+    return acc, cnt, min_cos
+
+
+def _accepted_map(shape: tuple[int, int], sel: torch.Tensor, keep: torch.Tensor, d_r: torch.Tensor,
+                  device) -> torch.Tensor:
+    """(H, W) depth map holding the depths ``d_r`` of the kept pixels ``sel[keep]`` only (0 elsewhere)."""
+    h, w = shape
+    acc_map = torch.zeros(h * w, device=device)
+    acc_map[sel[keep]] = d_r[keep]
+    return acc_map.view(h, w)
+
+
+def _view_points(view: View, depth: torch.Tensor, sel: torch.Tensor, keep: torch.Tensor, acc: torch.Tensor,
+                 cnt: torch.Tensor, min_cos: torch.Tensor, Kinv_r: torch.Tensor, Tinv_r: torch.Tensor, pix: torch.Tensor,
+                 device) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(xyz, rgb, world normals, num_views, max_angle_deg) of the kept pixels ``sel[keep]`` of ``view``."""
+    nrm = depth_normals(depth, Kinv_r, pix).reshape(-1, 3)[sel][keep]
+    rgb = torch.from_numpy(view.color.reshape(-1, 3)).to(device)[sel][keep]
+    return ((acc[:, keep] / cnt[keep]).T.cpu().numpy(), rgb.cpu().numpy(), (nrm @ Tinv_r[:3, :3].T).cpu().numpy(),
+            cnt[keep].cpu().numpy().astype(np.int32), np.degrees(np.arccos(np.clip(min_cos[keep].cpu().numpy(), -1, 1))))
+
+
+def _fused_points(parts: list[tuple], accepted: list[int], sink) -> FusedPoints:
+    """The :class:`FusedPoints` of the views' ``parts`` (in view order), or of ``sink`` when given."""
+    if sink is not None:
+        xyz, rgb, nrm, cnt, ang = sink.result()
+        return FusedPoints(xyz, rgb, nrm, cnt, ang, accepted)
+    if not parts:
+        z = np.zeros((0, 3))
+        return FusedPoints(z, z.astype(np.uint8), z, np.zeros(0, np.int32), np.zeros(0), accepted)
+    out_xyz, out_rgb, out_n, out_cnt, out_ang = zip(*parts, strict=True)
+    return FusedPoints(
+        xyz=np.concatenate(out_xyz).astype(np.float64),
+        rgb=np.concatenate(out_rgb),
+        normals=np.concatenate(out_n).astype(np.float64),
+        num_views=np.concatenate(out_cnt),
+        max_angle_deg=np.concatenate(out_ang),
+        accepted_per_view=accepted,
+    )
+
+
 def fuse(
     model: SparseModel,
     depths: list[torch.Tensor],
@@ -336,13 +434,9 @@ def fuse(
     views = model.views
     h, w = depths[0].shape
     pix = pixel_grid(h, w, device)
-    out_xyz, out_rgb, out_n, out_cnt, out_ang = [], [], [], [], []
+    parts = []
     accepted = [0] * len(views)
-    f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(device)  # noqa: E731
-    K = [f32(v.K) for v in views]
-    Kinv = [f32(np.linalg.inv(v.K)) for v in views]
-    T = [f32(v.cam_from_world) for v in views]
-    Tinv = [f32(np.linalg.inv(v.cam_from_world)) for v in views]
+    cams = _cameras(views, device)
     for r, vr in enumerate(views):
         d_full = depths[r].reshape(-1)
         sel = torch.nonzero(d_full > 0).squeeze(1)
@@ -352,61 +446,20 @@ def fuse(
             continue
         p = pix[:, sel]
         d_r = d_full[sel]
-        Xw = Tinv[r][:3, :3] @ ((Kinv[r] @ p) * d_r) + Tinv[r][:3, 3:]  # (3, M) world
-        acc = Xw.clone()
-        cnt = torch.ones_like(d_r)
-        ray_r = Xw - Tinv[r][:3, 3:]
-        ray_r = ray_r / ray_r.norm(dim=0, keepdim=True).clamp_min(1e-12)
-        min_cos = torch.ones_like(d_r)
-        # world -> camera r, for the back-projections of the neighbours
-        for n in neighbours[r]:
-            xn = K[n] @ (T[n][:3, :3] @ Xw + T[n][:3, 3:])
-            zn = xn[2]
-            un = xn[0] / zn.clamp_min(1e-9)
-            vn = xn[1] / zn.clamp_min(1e-9)
-            grid = torch.stack([un * (2.0 / w) - 1, vn * (2.0 / h) - 1], -1).view(1, 1, -1, 2)
-            dn = F.grid_sample(depths[n][None, None], grid, mode="nearest", padding_mode="zeros", align_corners=False).view(-1)
-            Xw2 = Tinv[n][:3, :3] @ ((Kinv[n] @ torch.stack([un, vn, torch.ones_like(un)])) * dn) + Tinv[n][:3, 3:]
-            xr2 = K[r] @ (T[r][:3, :3] @ Xw2 + T[r][:3, 3:])
-            zr2 = xr2[2]
-            zc = zr2.clamp_min(1e-9)
-            err2 = (xr2[0] / zc - p[0]) ** 2 + (xr2[1] / zc - p[1]) ** 2
-            good = (zn > 0) & (dn > 0) & (err2 < max_reproj_px**2) & ((zr2 - d_r).abs() < max_rel_depth * d_r)
-            acc += Xw2 * good
-            cnt += good
-            ray_n = Xw - Tinv[n][:3, 3:]
-            cosang = (ray_r * ray_n).sum(0) / ray_n.norm(dim=0).clamp_min(1e-12)
-            min_cos = torch.where(good, torch.minimum(min_cos, cosang), min_cos)
+        Xw = cams.Tinv[r][:3, :3] @ ((cams.Kinv[r] @ p) * d_r) + cams.Tinv[r][:3, 3:]  # (3, M) world
+        acc, cnt, min_cos = _confirmations(r, neighbours[r], Xw, p, d_r, depths, cams, (h, w), max_reproj_px,
+                                           max_rel_depth)
         keep = cnt >= 1 + min_consistent
         if min_angle_deg > 0:
             keep &= min_cos <= float(np.cos(np.radians(min_angle_deg)))
         accepted[r] = int(keep.sum())
         if accepted_out is not None:
-            acc_map = torch.zeros(h * w, device=device)
-            acc_map[sel[keep]] = d_r[keep]
-            accepted_out(r, acc_map.view(h, w))
+            accepted_out(r, _accepted_map((h, w), sel, keep, d_r, device))
         if not bool(keep.any()):
             continue
-        nrm = depth_normals(depths[r], Kinv[r], pix).reshape(-1, 3)[sel][keep]
-        rgb = torch.from_numpy(vr.color.reshape(-1, 3)).to(device)[sel][keep]
-        part = ((acc[:, keep] / cnt[keep]).T.cpu().numpy(), rgb.cpu().numpy(), (nrm @ Tinv[r][:3, :3].T).cpu().numpy(),
-                cnt[keep].cpu().numpy().astype(np.int32), np.degrees(np.arccos(np.clip(min_cos[keep].cpu().numpy(), -1, 1))))
+        part = _view_points(vr, depths[r], sel, keep, acc, cnt, min_cos, cams.Kinv[r], cams.Tinv[r], pix, device)
         if sink is not None:
             sink.add(*part)
-            continue
-        for lst, a in zip((out_xyz, out_rgb, out_n, out_cnt, out_ang), part, strict=True):
-            lst.append(a)
-    if sink is not None:
-        xyz, rgb, nrm, cnt, ang = sink.result()
-        return FusedPoints(xyz, rgb, nrm, cnt, ang, accepted)
-    if not out_xyz:
-        z = np.zeros((0, 3))
-        return FusedPoints(z, z.astype(np.uint8), z, np.zeros(0, np.int32), np.zeros(0), accepted)
-    return FusedPoints(
-        xyz=np.concatenate(out_xyz).astype(np.float64),
-        rgb=np.concatenate(out_rgb),
-        normals=np.concatenate(out_n).astype(np.float64),
-        num_views=np.concatenate(out_cnt),
-        max_angle_deg=np.concatenate(out_ang),
-        accepted_per_view=accepted,
-    )
+        else:
+            parts.append(part)
+    return _fused_points(parts, accepted, sink)
