@@ -729,7 +729,7 @@ report:
   histogram_bin_mm: 0.1
   # The CT mesh and the surface are decimated to at most this many triangles in report.html.
   html_max_faces: 100000
-  # The cloud is subsampled (uniformly at random, seed 0) to at most this many points in report.html.
+  # The cloud is subsampled (uniformly at random, seed 0) to at most this many points in report.html (<= 0: all points).
   html_max_points: 50000
   # Number of viewpoints rendered off-screen for the PNG distance colour maps.
   png_views: 3
@@ -737,5 +737,5 @@ report:
   png_size_px: 900
   # The meshes are decimated to at most this many triangles for the PNG renderings.
   png_max_faces: 20000
-  # The cloud is subsampled to at most this many points for the PNG renderings.
+  # The cloud is subsampled to at most this many points for the PNG renderings (<= 0: all points).
   png_max_points: 30000

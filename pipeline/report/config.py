@@ -28,7 +28,7 @@ class ReportConfig:
     """The CT mesh and the surface are decimated to at most this many triangles in report.html."""
 
     html_max_points: int = 50_000
-    """The cloud is subsampled (uniformly at random, seed 0) to at most this many points in report.html."""
+    """The cloud is subsampled (uniformly at random, seed 0) to at most this many points in report.html (<= 0: all points)."""
 
     png_views: int = 3
     """Number of viewpoints rendered off-screen for the PNG distance colour maps."""
@@ -40,4 +40,4 @@ class ReportConfig:
     """The meshes are decimated to at most this many triangles for the PNG renderings."""
 
     png_max_points: int = 30_000
-    """The cloud is subsampled to at most this many points for the PNG renderings."""
+    """The cloud is subsampled to at most this many points for the PNG renderings (<= 0: all points)."""
