@@ -10,6 +10,7 @@ import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,6 +18,11 @@ from pipeline.dense.config import DenseConfig
 from pipeline.errors import ConfigError, InputError, StageFailed
 from pipeline.io_utils import atomic_path, write_json
 from pipeline.log import get_logger, progress
+
+if TYPE_CHECKING:  # torch is imported only where the stage runs
+    from pipeline.dense.mvs import DepthMap, FusedPoints, PlaneSweep
+    from pipeline.dense.stream import DepthStore
+    from pipeline.dense.views import SparseModel
 
 log = get_logger(__name__)
 
@@ -67,6 +73,123 @@ def _torch_device(name: str):
     return torch.device(name)
 
 
+def _views_and_sources(cfg: DenseConfig, model_dir: Path, frames_dir: Path | None, images_dir: Path | None,
+                       masks_dir: Path | None) -> tuple[SparseModel, list[list[int]], list[list[int]]]:
+    """(model, source views of each view for the sweep, consistency neighbours of each view)."""
+    from pipeline.dense.views import load_model, select_sources
+
+    model = load_model(model_dir, frames_dir, cfg.max_image_size_px, images_dir=images_dir, masks_dir=masks_dir)
+    sources = select_sources(model, cfg.num_sources, cfg.min_tri_angle_deg, cfg.num_wide_sources)
+    if cfg.num_consistency_views == cfg.num_sources:
+        neighbours = sources
+    else:
+        neighbours = select_sources(model, cfg.num_consistency_views, cfg.min_tri_angle_deg * 0.5, cfg.num_wide_sources)
+    return model, sources, neighbours
+
+
+def _sweep_view(cfg: DenseConfig, sweep: PlaneSweep, r: int, sources_r: list[int], rng: tuple[float, float]) -> DepthMap:
+    """Photometric depth map (:class:`~pipeline.dense.mvs.DepthMap`) of view ``r``, median-filtered when asked."""
+    dm = sweep.depth(
+        r,
+        sources_r,
+        rng[0],
+        rng[1],
+        cfg.num_hypotheses,
+        cfg.num_refine_hypotheses,
+        cfg.refine_range_steps,
+        cfg.min_ncc,
+        cfg.min_texture,
+        cfg.refine_passes,
+    )
+    if cfg.depth_median_px in (3, 5):
+        dm.depth = median_filtered(dm.depth, cfg.depth_median_px)
+    return dm
+
+
+def _sweep_views(cfg: DenseConfig, model: SparseModel, sweep: PlaneSweep, sources: list[list[int]], depths: DepthStore,
+                 device) -> tuple[list[dict], list[np.ndarray]]:
+    """Plane sweep of every view into ``depths``: (per-view statistics, every 8th valid depth of each view).
+
+    The depth sample gives the median depth without holding the maps.
+    """
+    import torch
+
+    from pipeline.dense.views import depth_range
+
+    depth_sample = []
+    per_view = []
+    for r in progress(range(len(model.views)), total=len(model.views), desc="plane sweep"):
+        rng = depth_range(model, r, cfg.depth_margin)
+        if rng is None or not sources[r]:
+            log.warning("dense: view %s has too few sparse points for a depth range; skipped", model.views[r].name)
+            depths.put(r, torch.zeros(sweep.h, sweep.w, device=device))
+            per_view.append({"name": model.views[r].name, "valid": 0, "valid_fov": int(model.views[r].mask.sum())})
+            continue
+        dm = _sweep_view(cfg, sweep, r, sources[r], rng)
+        depths.put(r, dm.depth)
+        depth_sample.append(dm.depth[dm.depth > 0][::8].cpu().numpy())
+        per_view.append(
+            {
+                "name": model.views[r].name,
+                "sources": [model.views[s].name for s in sources[r]],
+                "depth_range": [float(rng[0]), float(rng[1])],
+                "valid": int((dm.depth > 0).sum()),
+                "valid_fov": int(model.views[r].mask.sum()),
+            }
+        )
+    return per_view, depth_sample
+
+
+def _depth_stats(cfg: DenseConfig, model: SparseModel, per_view: list[dict], depth_sample: list[np.ndarray]) -> dict:
+    """The stage's statistics of the photometric depth maps; fails the stage when every map is empty."""
+    valid_px = sum(v["valid"] for v in per_view)
+    if valid_px == 0:
+        raise StageFailed(
+            "dense",
+            f"every depth map is empty ({len(model.views)} views): no pixel reached NCC {cfg.min_ncc}; "
+            "the frames may be textureless or the SfM poses wrong (check sfm.json)",
+        )
+    return {"views": per_view, "num_depth_pixels": valid_px,
+            "median_depth": float(np.median(np.concatenate(depth_sample))),
+            "fx_work": float(model.views[0].K[0, 0])}
+
+
+def _geometric(cfg: DenseConfig, sweep: PlaneSweep, depths: DepthStore, sources: list[list[int]],
+               neighbours: list[list[int]], per_view: list[dict]) -> None:
+    """Geometric passes over the maps of ``depths`` (in place); ``per_view`` keeps the photometric counts."""
+    from pipeline.dense.geometric import geometric_passes
+
+    valid = geometric_passes(sweep, depths, sources, neighbours, passes=cfg.geometric_passes, min_ncc=cfg.min_ncc,
+                             min_texture=cfg.min_texture, rel_tol=cfg.max_rel_depth_diff,
+                             weight=cfg.geometric_weight, max_support=cfg.geometric_max_support,
+                             median_px=cfg.depth_median_px, progress=progress)
+    for v, k in zip(per_view, valid, strict=True):
+        v["valid_photometric"], v["valid"] = v["valid"], k
+
+
+def _fuse_into_voxels(cfg: DenseConfig, model: SparseModel, depths: DepthStore, neighbours: list[list[int]], device,
+                      stats: dict) -> FusedPoints:
+    """Consistency filter and fusion of the maps of ``depths``, merged view by view into the cloud's voxel grid."""
+    from pipeline.dense.mvs import fuse
+    from pipeline.dense.stream import VoxelAccumulator
+
+    sink = VoxelAccumulator(cloud_voxel(cfg, stats))
+    fused = fuse(
+        model,
+        depths,
+        neighbours,
+        cfg.min_consistent_views,
+        cfg.max_reproj_error_px,
+        cfg.max_rel_depth_diff,
+        device,
+        min_angle_deg=cfg.min_fused_angle_deg,
+        sink=sink,
+        accepted_out=depths.put_accepted,
+    )
+    stats["num_fused_raw"] = sink.num_added
+    return fused
+
+
 def torch_depth_and_fuse(cfg: DenseConfig, model_dir: Path, timings: dict, *, out_dir: Path,
                          frames_dir: Path | None = None, images_dir: Path | None = None,
                          masks_dir: Path | None = None) -> tuple:
@@ -79,95 +202,28 @@ def torch_depth_and_fuse(cfg: DenseConfig, model_dir: Path, timings: dict, *, ou
     """
     import torch
 
-    from pipeline.dense.mvs import PlaneSweep, fuse
-    from pipeline.dense.stream import DepthStore, VoxelAccumulator
-    from pipeline.dense.views import depth_range, load_model, select_sources
+    from pipeline.dense.mvs import PlaneSweep
+    from pipeline.dense.stream import DepthStore
 
     torch.set_num_threads(max(1, cfg.num_threads))
     device = _torch_device(cfg.device)
     t0 = time.perf_counter()
-    model = load_model(model_dir, frames_dir, cfg.max_image_size_px, images_dir=images_dir, masks_dir=masks_dir)
-    sources = select_sources(model, cfg.num_sources, cfg.min_tri_angle_deg, cfg.num_wide_sources)
-    if cfg.num_consistency_views == cfg.num_sources:
-        neighbours = sources
-    else:
-        neighbours = select_sources(model, cfg.num_consistency_views, cfg.min_tri_angle_deg * 0.5, cfg.num_wide_sources)
+    model, sources, neighbours = _views_and_sources(cfg, model_dir, frames_dir, images_dir, masks_dir)
     timings["load_s"] = time.perf_counter() - t0
     sweep = PlaneSweep(model, device, window=cfg.ncc_window_px, num_best=cfg.num_best_sources, coarse_scale=cfg.coarse_scale)
     depths = DepthStore(Path(out_dir) / "depth_maps", [v.name for v in model.views], (sweep.h, sweep.w), device)
-    depth_sample = []  # every 8th valid depth of each view: the median depth without holding the maps
-    per_view = []
     t0 = time.perf_counter()
     with torch.inference_mode():
-        for r in progress(range(len(model.views)), total=len(model.views), desc="plane sweep"):
-            rng = depth_range(model, r, cfg.depth_margin)
-            if rng is None or not sources[r]:
-                log.warning("dense: view %s has too few sparse points for a depth range; skipped", model.views[r].name)
-                depths.put(r, torch.zeros(sweep.h, sweep.w, device=device))
-                per_view.append({"name": model.views[r].name, "valid": 0, "valid_fov": int(model.views[r].mask.sum())})
-                continue
-            dm = sweep.depth(
-                r,
-                sources[r],
-                rng[0],
-                rng[1],
-                cfg.num_hypotheses,
-                cfg.num_refine_hypotheses,
-                cfg.refine_range_steps,
-                cfg.min_ncc,
-                cfg.min_texture,
-                cfg.refine_passes,
-            )
-            if cfg.depth_median_px in (3, 5):
-                dm.depth = median_filtered(dm.depth, cfg.depth_median_px)
-            depths.put(r, dm.depth)
-            depth_sample.append(dm.depth[dm.depth > 0][::8].cpu().numpy())
-            per_view.append(
-                {
-                    "name": model.views[r].name,
-                    "sources": [model.views[s].name for s in sources[r]],
-                    "depth_range": [float(rng[0]), float(rng[1])],
-                    "valid": int((dm.depth > 0).sum()),
-                    "valid_fov": int(model.views[r].mask.sum()),
-                }
-            )
+        per_view, depth_sample = _sweep_views(cfg, model, sweep, sources, depths, device)
         timings["depth_s"] = time.perf_counter() - t0
-        valid_px = sum(v["valid"] for v in per_view)
-        if valid_px == 0:
-            raise StageFailed(
-                "dense",
-                f"every depth map is empty ({len(model.views)} views): no pixel reached NCC {cfg.min_ncc}; "
-                "the frames may be textureless or the SfM poses wrong (check sfm.json)",
-            )
-        stats = {"views": per_view, "num_depth_pixels": valid_px,
-                 "median_depth": float(np.median(np.concatenate(depth_sample))),
-                 "fx_work": float(model.views[0].K[0, 0])}
+        stats = _depth_stats(cfg, model, per_view, depth_sample)
         if cfg.geometric_passes > 0:
             t0 = time.perf_counter()
-            from pipeline.dense.geometric import geometric_passes
-
-            valid = geometric_passes(sweep, depths, sources, neighbours, passes=cfg.geometric_passes, min_ncc=cfg.min_ncc,
-                                     min_texture=cfg.min_texture, rel_tol=cfg.max_rel_depth_diff,
-                                     weight=cfg.geometric_weight, max_support=cfg.geometric_max_support,
-                                     median_px=cfg.depth_median_px, progress=progress)
-            for v, k in zip(per_view, valid, strict=True):
-                v["valid_photometric"], v["valid"] = v["valid"], k
+            _geometric(cfg, sweep, depths, sources, neighbours, per_view)
             timings["geometric_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        fused = fuse(
-            model,
-            depths,
-            neighbours,
-            cfg.min_consistent_views,
-            cfg.max_reproj_error_px,
-            cfg.max_rel_depth_diff,
-            device,
-            min_angle_deg=cfg.min_fused_angle_deg,
-            sink=(sink := VoxelAccumulator(cloud_voxel(cfg, stats))),
-            accepted_out=depths.put_accepted,
-        )
+        fused = _fuse_into_voxels(cfg, model, depths, neighbours, device, stats)
         timings["fusion_s"] = time.perf_counter() - t0
-        stats["num_fused_raw"] = sink.num_added
     add_acceptance(per_view, fused)
     return fused, model, stats
 
@@ -448,14 +504,10 @@ def _fragment_entry(frag: dict, path: str, summary: dict) -> dict:
     }
 
 
-def _reconstruct(cfg: DenseConfig, backend: str, frames_dir: Path | None, sfm_dir: Path, out_dir: Path,
-                 colmap: Path | None) -> tuple[dict, DenseResult]:
-    """Depth maps, fusion, clean-up and surface of the model ``sfm_dir/model`` into ``out_dir``."""
-    from pipeline._o3d import o3d
-
-    timings: dict[str, float] = {}
-    t_all = time.perf_counter()
-    out_dir.mkdir(parents=True, exist_ok=True)
+def _depth_and_fuse(cfg: DenseConfig, backend: str, frames_dir: Path | None, sfm_dir: Path, out_dir: Path,
+                    colmap: Path | None, timings: dict) -> tuple[FusedPoints, SparseModel, dict, str]:
+    """(fused points, model, stats, what made them) of the COLMAP workspace ``colmap`` when given,
+    else of ``sfm_dir/model`` by ``backend``."""
     if colmap is not None:
         import torch
 
@@ -463,47 +515,42 @@ def _reconstruct(cfg: DenseConfig, backend: str, frames_dir: Path | None, sfm_di
         from pipeline.dense.workspace import find_workspace
 
         torch.set_num_threads(max(1, cfg.num_threads))
-        fused, model, stats, backend = workspace_depth_and_fuse(cfg, find_workspace(colmap), out_dir, timings,
-                                                                _torch_device(cfg.device))
-    elif backend == "colmap":
-        log.info("dense: %s backend", backend)
-        fused, model, stats = colmap_depth_and_fuse(cfg, Path(frames_dir), sfm_dir, out_dir, timings)
-    else:
-        log.info("dense: %s backend", backend)
-        fused, model, stats = torch_depth_and_fuse(cfg, sfm_dir / "model", timings, out_dir=out_dir,
-                                                   frames_dir=Path(frames_dir))
-    n_raw = int(stats.get("num_fused_raw", len(fused.xyz)))  # consistent pixels, before the voxel grid
-    if len(fused.xyz) == 0:
-        raise StageFailed(
-            "dense",
-            f"no depth survived the consistency check ({stats['num_depth_pixels']} depth pixels, "
-            f"{cfg.min_consistent_views} agreeing views required); lower dense.min_consistent_views or "
-            "dense.min_ncc, or check the SfM poses",
-        )
-    t0 = time.perf_counter()
-    pcd, scalars = clean_cloud(fused, np.array([v.center for v in model.views]), cfg, stats)
-    timings["cleanup_s"] = time.perf_counter() - t0
-    n = len(pcd.points)
-    if n == 0:
-        raise StageFailed("dense", f"clean-up removed all {n_raw} fused points; raise dense.outlier_std_ratio")
+        return workspace_depth_and_fuse(cfg, find_workspace(colmap), out_dir, timings, _torch_device(cfg.device))
+    log.info("dense: %s backend", backend)
+    if backend == "colmap":
+        return (*colmap_depth_and_fuse(cfg, Path(frames_dir), sfm_dir, out_dir, timings), backend)
+    return (*torch_depth_and_fuse(cfg, sfm_dir / "model", timings, out_dir=out_dir, frames_dir=Path(frames_dir)), backend)
+
+
+def _write_cloud(path: Path, pcd, scalars: dict[str, np.ndarray]) -> None:
+    """The cleaned cloud as PLY: points (SfM units), normals, 8-bit colours and the per-point ``scalars``."""
     from pipeline.report.ply import write_ply
 
-    write_ply(out_dir / "cloud.ply", np.asarray(pcd.points), normals=np.asarray(pcd.normals),
+    write_ply(path, np.asarray(pcd.points), normals=np.asarray(pcd.normals),
               colors=np.clip(np.round(np.asarray(pcd.colors) * 255), 0, 255).astype(np.uint8), scalars=scalars,
               comments=["units sfm (arbitrary scale)", "num_views depth maps agreeing on the point (own included)",
                         "tri_angle_deg widest angle between agreeing rays (deg)"])
-    surface_path = None
-    n_vert = 0
-    if cfg.poisson_depth > 0 and n >= 100:
-        t0 = time.perf_counter()
-        mesh = poisson_surface(pcd, cfg.poisson_depth, cfg.poisson_trim_quantile)
-        timings["surface_s"] = time.perf_counter() - t0
-        n_vert = len(mesh.vertices)
-        surface_path = out_dir / "surface.ply"
-        with atomic_path(surface_path) as tmp:
-            o3d.io.write_triangle_mesh(str(tmp), mesh)
-    timings["total_s"] = time.perf_counter() - t_all
-    summary = {
+
+
+def _write_surface(cfg: DenseConfig, pcd, out_dir: Path, timings: dict) -> tuple[Path | None, int]:
+    """Poisson ``surface.ply`` of the cleaned cloud, unless turned off or under 100 points: (path or None, vertices)."""
+    from pipeline._o3d import o3d
+
+    if not (cfg.poisson_depth > 0 and len(pcd.points) >= 100):
+        return None, 0
+    t0 = time.perf_counter()
+    mesh = poisson_surface(pcd, cfg.poisson_depth, cfg.poisson_trim_quantile)
+    timings["surface_s"] = time.perf_counter() - t0
+    surface_path = out_dir / "surface.ply"
+    with atomic_path(surface_path) as tmp:
+        o3d.io.write_triangle_mesh(str(tmp), mesh)
+    return surface_path, len(mesh.vertices)
+
+
+def _summary(cfg: DenseConfig, backend: str, model: SparseModel, stats: dict, n_raw: int, n: int, n_vert: int,
+             timings: dict) -> dict:
+    """The content of ``dense.json`` for one model (``fragments`` added by :func:`run`)."""
+    return {
         "backend": backend,
         "num_views": len(model.views),
         "width": int(model.views[0].shape[1]),
@@ -520,6 +567,33 @@ def _reconstruct(cfg: DenseConfig, backend: str, frames_dir: Path | None, sfm_di
         "config": dataclasses.asdict(cfg),
         "views": stats.get("views", []),
     }
+
+
+def _reconstruct(cfg: DenseConfig, backend: str, frames_dir: Path | None, sfm_dir: Path, out_dir: Path,
+                 colmap: Path | None) -> tuple[dict, DenseResult]:
+    """Depth maps, fusion, clean-up and surface of the model ``sfm_dir/model`` into ``out_dir``."""
+    timings: dict[str, float] = {}
+    t_all = time.perf_counter()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fused, model, stats, backend = _depth_and_fuse(cfg, backend, frames_dir, sfm_dir, out_dir, colmap, timings)
+    n_raw = int(stats.get("num_fused_raw", len(fused.xyz)))  # consistent pixels, before the voxel grid
+    if len(fused.xyz) == 0:
+        raise StageFailed(
+            "dense",
+            f"no depth survived the consistency check ({stats['num_depth_pixels']} depth pixels, "
+            f"{cfg.min_consistent_views} agreeing views required); lower dense.min_consistent_views or "
+            "dense.min_ncc, or check the SfM poses",
+        )
+    t0 = time.perf_counter()
+    pcd, scalars = clean_cloud(fused, np.array([v.center for v in model.views]), cfg, stats)
+    timings["cleanup_s"] = time.perf_counter() - t0
+    n = len(pcd.points)
+    if n == 0:
+        raise StageFailed("dense", f"clean-up removed all {n_raw} fused points; raise dense.outlier_std_ratio")
+    _write_cloud(out_dir / "cloud.ply", pcd, scalars)
+    surface_path, n_vert = _write_surface(cfg, pcd, out_dir, timings)
+    timings["total_s"] = time.perf_counter() - t_all
+    summary = _summary(cfg, backend, model, stats, n_raw, n, n_vert, timings)
     summary_path = write_json(out_dir / "dense.json", summary)
     log.info("dense: %d points (%d fused), %.1f s", n, n_raw, timings["total_s"])
     return summary, DenseResult(
