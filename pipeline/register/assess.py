@@ -284,60 +284,56 @@ def on_the_flank(points: np.ndarray, T: np.ndarray, T_alt: np.ndarray, target, c
     return True
 
 
-def assess_pose(points: np.ndarray, T: np.ndarray, target, cfg, *, space=None, cameras=None,
-                alternatives: list[np.ndarray] = (), converged: bool = True, reason: str = "converged",
-                noise_cloud: float | None = None, threads: int | None = None) -> Assessment:
-    """The verdict on ``T_ct_from_cloud`` ``T`` for ``points`` (see the module docstring).
-
-    Args:
-        alternatives: other poses the search refined; the best one more than
-            ``cfg.assess_distinct_mm`` from ``T`` gives the margin.
-        converged, reason: the refinement's convergence (a failure is a failed check).
-    """
-    P = np.asarray(points, np.float64)
-    if noise_cloud is None:
-        noise_cloud = cloud_noise(P)
-    f = fit_terms(P, T, target, cfg, noise_cloud, space=space, cameras=cameras, threads=threads)
-    failures: list[tuple[str, str]] = []  # (check, message), in the order the checks run
-
-    def fail(check: str, message: str) -> None:
-        failures.append((check, message))
-
-    if not converged:
-        fail("converged", f"did not converge ({reason})")
+def _residual_failures(f: dict, cfg, *, with_cameras: bool) -> list[tuple[str, str]]:
+    """The checks of the residuals against the cloud's own noise, the scale and the free space."""
+    out: list[tuple[str, str]] = []
     if f["inlier_fraction"] < cfg.min_inlier_fraction:
-        fail("inliers", f"only {f['inlier_fraction']:.0%} of the points lie within {f['threshold_mm']:.2g} mm "
-                        f"({cfg.assess_inlier_sigmas:g} x the expected {f['expected_rms_mm']:.2g} mm) of the CT")
+        out.append(("inliers", f"only {f['inlier_fraction']:.0%} of the points lie within {f['threshold_mm']:.2g} mm "
+                               f"({cfg.assess_inlier_sigmas:g} x the expected {f['expected_rms_mm']:.2g} mm) of the CT"))
     if not (f["rms_mm"] <= cfg.assess_max_rms_ratio * f["expected_rms_mm"]):
-        fail("rms", f"inlier RMS {f['rms_mm']:.3g} mm > {cfg.assess_max_rms_ratio:g} x the expected {f['expected_rms_mm']:.2g} mm")
+        out.append(("rms", f"inlier RMS {f['rms_mm']:.3g} mm > {cfg.assess_max_rms_ratio:g} x the expected {f['expected_rms_mm']:.2g} mm"))
     # the RMS of residuals cut at the inlier threshold stays small even when they spread evenly
     # up to it (a wrong pose that grazes the walls); their median does not: a Gaussian with
     # assess_max_rms_ratio x the expected RMS has its median at 0.674 x that
     max_median = 0.674 * cfg.assess_max_rms_ratio * f["expected_rms_mm"]
     if not (f["median_mm"] <= max_median):
-        fail("median", f"inlier median distance {f['median_mm']:.3g} mm > {max_median:.2g} mm (residuals spread "
-                       f"evenly up to the inlier threshold, not like noise of {f['expected_rms_mm']:.2g} mm)")
-    if not (f["relative_rms"] <= cfg.max_relative_rms) and not (space is not None and cameras is not None):
+        out.append(("median", f"inlier median distance {f['median_mm']:.3g} mm > {max_median:.2g} mm (residuals spread "
+                              f"evenly up to the inlier threshold, not like noise of {f['expected_rms_mm']:.2g} mm)"))
+    if not (f["relative_rms"] <= cfg.max_relative_rms) and not with_cameras:
         # (the bare cloud's sanity check; with cameras the expected residual above is the test)
-        fail("relative_rms", f"RMS is {f['relative_rms']:.3f} of the cloud radius > {cfg.max_relative_rms}")
+        out.append(("relative_rms", f"RMS is {f['relative_rms']:.3f} of the cloud radius > {cfg.max_relative_rms}"))
     if not (cfg.min_scale <= f["scale"] <= cfg.max_scale):
-        fail("scale", f"scale {f['scale']:.3g} outside [{cfg.min_scale}, {cfg.max_scale}]")
+        out.append(("scale", f"scale {f['scale']:.3g} outside [{cfg.min_scale}, {cfg.max_scale}]"))
     if not f["cameras_in_lumen"]:
-        fail("cameras_in_lumen", "free space: a camera lies outside the CT lumen or behind a wall")
+        out.append(("cameras_in_lumen", "free space: a camera lies outside the CT lumen or behind a wall"))
     if f["visible_fraction"] < cfg.assess_min_visible_fraction:
-        fail("visibility", f"free space: only {f['visible_fraction']:.0%} of the inliers are visible from a camera "
-                           "(a CT wall lies between them)")
-    ref = P[:: max(1, len(P) // 256)]
-    if cfg.assess_stationary_mm > 0 and f["inliers"].sum() >= 7:
-        from pipeline.register.icp import fine_options, run_icp
+        out.append(("visibility", f"free space: only {f['visible_fraction']:.0%} of the inliers are visible from a camera "
+                                  "(a CT wall lies between them)"))
+    return out
 
-        idx = np.linspace(0, len(P) - 1, min(len(P), cfg.refine_points)).astype(np.int64)
-        T_min = run_icp(P[idx], target, T, fine_options(cfg, T, threads)).T
-        d = sv.apply(T_min, ref) - sv.apply(T, ref)
-        moved = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
-        if moved > cfg.assess_stationary_mm:
-            fail("stationary", f"not at a minimum of the fit: a refinement moves it by {moved:.2g} mm "
-                               f"(> {cfg.assess_stationary_mm:g})")
+
+def _stationary_failure(P: np.ndarray, T: np.ndarray, ref: np.ndarray, f: dict, target, cfg,
+                        threads: int | None) -> list[tuple[str, str]]:
+    """A refinement from ``T`` must leave it where it is: residuals can look right on a pose a
+    degree or two off."""
+    if not (cfg.assess_stationary_mm > 0 and f["inliers"].sum() >= 7):
+        return []
+    from pipeline.register.icp import fine_options, run_icp
+
+    idx = np.linspace(0, len(P) - 1, min(len(P), cfg.refine_points)).astype(np.int64)
+    T_min = run_icp(P[idx], target, T, fine_options(cfg, T, threads)).T
+    d = sv.apply(T_min, ref) - sv.apply(T, ref)
+    moved = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+    if moved > cfg.assess_stationary_mm:
+        return [("stationary", f"not at a minimum of the fit: a refinement moves it by {moved:.2g} mm "
+                               f"(> {cfg.assess_stationary_mm:g})")]
+    return []
+
+
+def _margin(P: np.ndarray, T: np.ndarray, ref: np.ndarray, f: dict, alternatives, target, cfg, noise_cloud: float,
+            space, cameras, threads: int | None) -> tuple[float, int]:
+    """(relative fit-score margin of ``T`` over the best distinct alternative in a minimum of its
+    own (1 = none), alternatives set aside as on the slope of ``T``'s minimum)."""
     margin, flank = 1.0, 0
     for Ta in alternatives:
         d = sv.apply(Ta, ref) - sv.apply(T, ref)
@@ -349,14 +345,39 @@ def assess_pose(points: np.ndarray, T: np.ndarray, target, cfg, *, space=None, c
             flank += 1  # not a minimum of its own: how far along its slope the pose may lie is the predicted error's
             continue
         margin = min(margin, float(m))
+    return margin, flank
+
+
+def assess_pose(points: np.ndarray, T: np.ndarray, target, cfg, *, space=None, cameras=None,
+                alternatives: list[np.ndarray] = (), converged: bool = True, reason: str = "converged",
+                noise_cloud: float | None = None, threads: int | None = None) -> Assessment:
+    """The verdict on ``T_ct_from_cloud`` ``T`` for ``points`` (see the module docstring).
+
+    Args:
+        alternatives: other poses the search refined; the best one more than
+            ``cfg.assess_distinct_mm`` from ``T`` and in a minimum of its own gives the margin.
+        converged, reason: the refinement's convergence (a failure is a failed check).
+    """
+    P = np.asarray(points, np.float64)
+    if noise_cloud is None:
+        noise_cloud = cloud_noise(P)
+    f = fit_terms(P, T, target, cfg, noise_cloud, space=space, cameras=cameras, threads=threads)
+    failures: list[tuple[str, str]] = []  # (check, message), in the order the checks run
+    if not converged:
+        failures.append(("converged", f"did not converge ({reason})"))
+    failures += _residual_failures(f, cfg, with_cameras=space is not None and cameras is not None)
+    ref = P[:: max(1, len(P) // 256)]
+    failures += _stationary_failure(P, T, ref, f, target, cfg, threads)
+    margin, flank = _margin(P, T, ref, f, alternatives, target, cfg, noise_cloud, space, cameras, threads)
     if margin < cfg.assess_min_margin:
-        fail("margin", f"ambiguous: a pose more than {cfg.assess_distinct_mm:g} mm away fits within {max(margin, 0):.0%} of the best")
+        failures.append(("margin", f"ambiguous: a pose more than {cfg.assess_distinct_mm:g} mm away fits within {max(margin, 0):.0%} of the best"))
     if f["eig_ratio"] < cfg.min_eig_ratio:
-        fail("observability", f"unobservable: the view {weakest_mode(f['weakest'])} (information ratio {f['eig_ratio']:.2g} < {cfg.min_eig_ratio})")
+        failures.append(("observability", f"unobservable: the view {weakest_mode(f['weakest'])} (information ratio "
+                                          f"{f['eig_ratio']:.2g} < {cfg.min_eig_ratio})"))
     if not (f["predicted_error_mm"] <= cfg.assess_max_predicted_error_mm):
-        fail("predicted_error", f"weakly observable: a smooth deformation of {f['deformation_mm']:.2g} mm RMS (what the residuals allow) "
-                                f"could move it by ~{f['predicted_error_mm']:.2g} mm "
-                                f"(> {cfg.assess_max_predicted_error_mm:g}); the view {weakest_mode(f['weakest'])}")
+        failures.append(("predicted_error", f"weakly observable: a smooth deformation of {f['deformation_mm']:.2g} mm RMS "
+                                            f"(what the residuals allow) could move it by ~{f['predicted_error_mm']:.2g} mm "
+                                            f"(> {cfg.assess_max_predicted_error_mm:g}); the view {weakest_mode(f['weakest'])}"))
     success = not failures
     conf = 0.0
     if success:

@@ -95,21 +95,12 @@ def run_icp(
     radius = float(np.sqrt(np.mean(np.sum((P - centre) ** 2, axis=1)))) or 1.0
     history: list[dict] = []
     converged, reason = False, "max_iterations"
-    m = None
     it = 0
-    probe = P[:: max(1, len(P) // 256)]  # points on which the net motion of the transform is measured
-    past_T: list[np.ndarray] = [T.copy()]
-    step_len: list[float] = []
+    stall = _Stall(P, T, opts)
     for it in range(1, opts.iterations + 1):
         x = sv.apply(T, P)
-        m = mt.compute_matches(target, x, hints, opts.threads)
+        m, keep, rms = _matched(target, x, hints, opts)
         hints = m.faces
-        if opts.weighting == "sigma":
-            mt.filter_sigma(m, opts.inlier_sigma, opts.max_distance_mm)
-        else:
-            mt.filter_trimmed(m, opts.trim_fraction)
-        keep = m.weights > 0
-        rms = float(np.sqrt(np.mean(m.distances[keep] ** 2))) if keep.any() else np.inf
         scale_now = float(np.cbrt(np.linalg.det(T[:3, :3])))
         if keep.sum() < 6:
             reason = "too_few_matches"
@@ -119,22 +110,9 @@ def run_icp(
         except (ValueError, np.linalg.LinAlgError):
             reason = "degenerate"
             break
-        T_new = dT @ T
-        s_new, R_new, t_new = sv.decompose_similarity(T_new)
-        lo, hi = opts.scale_bounds
-        if not (lo <= s_new <= hi):
-            s_clamped = float(np.clip(s_new, lo, hi))
-            # keep the centroid of the matched points where the step put it
-            c = centre
-            moved = s_new * R_new @ c + t_new
-            T_new = sv.make_similarity(s_clamped, R_new, moved - s_clamped * R_new @ c)
-        # change of the transform: rotation angle, RMS motion of the points
-        dR = T_new[:3, :3] @ np.linalg.inv(T[:3, :3])
-        s_d = np.cbrt(np.linalg.det(dR))
-        d_rot = sv.rotation_angle_deg(dR / s_d)
-        d_move = float(np.linalg.norm(sv.apply(T_new, centre[None])[0] - sv.apply(T, centre[None])[0]))
-        d_scale = abs(s_d - 1.0) * radius * scale_now
-        d_trans = float(np.hypot(d_move, d_scale))
+        T_new = _clamp_scale(dT @ T, centre, opts.scale_bounds)
+        size_mm = radius * scale_now
+        d_rot, d_trans = _change(T, T_new, centre, radius, scale_now)
         T = T_new
         rec = {
             "iteration": it,
@@ -148,28 +126,14 @@ def run_icp(
         history.append(rec)
         if callback is not None:
             callback(rec)
-        size_mm = radius * scale_now
         if d_rot < opts.rotation_tol_deg and d_trans < opts.translation_tol * size_mm:
             converged, reason = True, "converged"
             break
-        step_len.append(float(np.sqrt(np.mean(np.sum((sv.apply(T, probe) - sv.apply(past_T[-1], probe)) ** 2, axis=1)))))
-        past_T.append(T.copy())
-        if opts.stall_window > 0 and len(past_T) > opts.stall_window:
-            T_old = past_T[-opts.stall_window - 1]
-            net = float(np.sqrt(np.mean(np.sum((sv.apply(T, probe) - sv.apply(T_old, probe)) ** 2, axis=1))))
-            path = sum(step_len[-opts.stall_window:])
-            if net < opts.stall_fraction * rms and net < 0.5 * path:
-                converged, reason = True, "stalled"
-                break
+        if stall.stalled(T, rms):
+            converged, reason = True, "stalled"
+            break
     # evaluate at the final transform
-    x = sv.apply(T, P)
-    m = mt.compute_matches(target, x, hints, opts.threads)
-    if opts.weighting == "sigma":
-        mt.filter_sigma(m, opts.inlier_sigma, opts.max_distance_mm)
-    else:
-        mt.filter_trimmed(m, opts.trim_fraction)
-    keep = m.weights > 0
-    rms = float(np.sqrt(np.mean(m.distances[keep] ** 2))) if keep.any() else np.inf
+    m, keep, rms = _matched(target, sv.apply(T, P), hints, opts)
     return IcpOutcome(
         T=T,
         iterations=it,
@@ -181,6 +145,63 @@ def run_icp(
         trimmed_rms_mm=mt.trimmed_rms(m.distances, opts.trim_fraction),
         history=history,
     )
+
+
+def _matched(target: mt.Target, x: np.ndarray, hints: np.ndarray | None, opts: IcpOptions):
+    """(matches of ``x`` weighted by ``opts.weighting``, their kept mask, RMS of the kept)."""
+    m = mt.compute_matches(target, x, hints, opts.threads)
+    if opts.weighting == "sigma":
+        mt.filter_sigma(m, opts.inlier_sigma, opts.max_distance_mm)
+    else:
+        mt.filter_trimmed(m, opts.trim_fraction)
+    keep = m.weights > 0
+    return m, keep, float(np.sqrt(np.mean(m.distances[keep] ** 2))) if keep.any() else np.inf
+
+
+def _clamp_scale(T_new: np.ndarray, centre: np.ndarray, bounds: tuple[float, float]) -> np.ndarray:
+    """``T_new`` with its scale clamped to ``bounds``, the centroid of the points kept where
+    the step put it."""
+    s_new, R_new, t_new = sv.decompose_similarity(T_new)
+    lo, hi = bounds
+    if lo <= s_new <= hi:
+        return T_new
+    s_clamped = float(np.clip(s_new, lo, hi))
+    moved = s_new * R_new @ centre + t_new
+    return sv.make_similarity(s_clamped, R_new, moved - s_clamped * R_new @ centre)
+
+
+def _change(T: np.ndarray, T_new: np.ndarray, centre: np.ndarray, radius: float, scale: float) -> tuple[float, float]:
+    """(rotation angle in degrees, motion in mm: of the centroid and of the scale at the cloud's
+    RMS ``radius`` (cloud units) at ``T``'s ``scale``) from ``T`` to ``T_new``."""
+    dR = T_new[:3, :3] @ np.linalg.inv(T[:3, :3])
+    s_d = np.cbrt(np.linalg.det(dR))
+    d_rot = sv.rotation_angle_deg(dR / s_d)
+    d_move = float(np.linalg.norm(sv.apply(T_new, centre[None])[0] - sv.apply(T, centre[None])[0]))
+    return d_rot, float(np.hypot(d_move, abs(s_d - 1.0) * radius * scale))
+
+
+class _Stall:
+    """Stall test: over the last ``opts.stall_window`` iterations the points moved on net less
+    than ``opts.stall_fraction`` of the RMS and less than half the path they travelled (the ICP
+    oscillates or creeps instead of converging)."""
+
+    def __init__(self, P: np.ndarray, T: np.ndarray, opts: IcpOptions):
+        self.probe = P[:: max(1, len(P) // 256)]  # points on which the net motion is measured
+        self.past_T = [T.copy()]
+        self.step_len: list[float] = []
+        self.opts = opts
+
+    def _moved(self, A: np.ndarray, B: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(np.sum((sv.apply(A, self.probe) - sv.apply(B, self.probe)) ** 2, axis=1))))
+
+    def stalled(self, T: np.ndarray, rms: float) -> bool:
+        self.step_len.append(self._moved(T, self.past_T[-1]))
+        self.past_T.append(T.copy())
+        w = self.opts.stall_window
+        if w <= 0 or len(self.past_T) <= w:
+            return False
+        net = self._moved(T, self.past_T[-w - 1])
+        return net < self.opts.stall_fraction * rms and net < 0.5 * sum(self.step_len[-w:])
 
 
 def fine_options(cfg: "RegisterConfig", T_start: np.ndarray, threads: int | None) -> IcpOptions:

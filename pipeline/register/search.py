@@ -176,40 +176,85 @@ def camera_search(points: np.ndarray, cameras: np.ndarray, target, space: FreeSp
     """
     rng = np.random.default_rng(seed)
     timings: dict[str, float] = {}
-    P = np.asarray(points, np.float64)
     C = np.asarray(cameras, np.float64).reshape(-1, 3)
-    c0 = C.mean(axis=0)
-    v = P - c0
-    L = np.linalg.norm(v, axis=1)
-    ok = L > 1e-9 * max(float(L.max()), 1e-300)
-    P, v, L = P[ok], v[ok], L[ok]
-    d = v / L[:, None]
-    view = d.mean(axis=0)
-    view = view / (np.linalg.norm(view) or 1.0)
+    rays = _Rays.from_cloud(points, C)
 
     t0 = time.perf_counter()
     table = space.lumen_table(target.tree, n=cfg.search_cube_cells, max_positions=cfg.search_positions)
     timings["table"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    X = table.positions
-    log_depth = np.log(table.depth_mm)
+    R, pos, log_s = _search_space(table, rays, cfg, prior, rng)
+    sup = np.flatnonzero(supported(rays.P))
+    best_key = _score_table(table, rays, sup, R, pos, log_s, cfg)
+    evaluated = len(pos) * len(R)
+    timings["score"] = time.perf_counter() - t0
+    if len(best_key) == 0:
+        return SearchResult([], evaluated, timings)
+
+    t0 = time.perf_counter()
+    Xh, Rh, med, score2 = _climb(table, space, rays, sup, table.positions[best_key[:, 0]], R[best_key[:, 1]], log_s, cfg, rng)
+    n_verify, n_starts = (cfg.search_verify, cfg.search_starts) if prior is None else (cfg.prior_verify, cfg.prior_starts)
+    order = np.argsort(-score2)[:n_verify]
+    order = order[np.isfinite(score2[order])]
+    Ts = _similarity(Xh[order], np.exp(med[order]), Rh[order], rays.c0)
+    timings["rays"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    Ts, score3, rms_cloud, size_mm = _verify(rays.P, C, Ts, target, space, log_s, cfg, rng, threads)
+    o3 = np.argsort(-score3)
+    if debug is not None:
+        debug.update(Ts=Ts[o3], score=score3[o3], rms=rms_cloud[o3], stage2=(Xh, Rh, med, score2))
+    timings["verify"] = time.perf_counter() - t0
+    return SearchResult(_distinct_hypotheses(rays.P, Ts, score3, o3, size_mm, cfg, n_starts), evaluated, timings)
+
+
+@dataclass
+class _Rays:
+    """The cloud as rays from the cameras' mean centre ``c0``: unit directions ``d`` and lengths
+    ``L`` of the points ``P`` (those off ``c0``), in the cloud's units."""
+
+    P: np.ndarray
+    d: np.ndarray
+    L: np.ndarray
+    c0: np.ndarray
+    view: np.ndarray
+    """Mean viewing direction (unit)."""
+
+    @classmethod
+    def from_cloud(cls, points: np.ndarray, cameras: np.ndarray) -> "_Rays":
+        P = np.asarray(points, np.float64)
+        c0 = cameras.mean(axis=0)
+        v = P - c0
+        L = np.linalg.norm(v, axis=1)
+        ok = L > 1e-9 * max(float(L.max()), 1e-300)
+        P, v, L = P[ok], v[ok], L[ok]
+        d = v / L[:, None]
+        view = d.mean(axis=0)
+        return cls(P, d, L, c0, view / (np.linalg.norm(view) or 1.0))
+
+
+def _search_space(table, rays: _Rays, cfg, prior: Prior | None, rng: np.random.Generator):
+    """(rotations (R,3,3), indices of the table positions searched, (log scale lo, hi)): the whole
+    lumen, every viewing direction and roll and the configured scales, or the prior's tolerance."""
     if prior is None:
-        R = rotation_samples(view, cfg.search_directions, cfg.search_rolls)
-        pos = np.arange(len(X))
-        log_s_lo, log_s_hi = np.log(cfg.min_scale), np.log(cfg.max_scale)
-    else:
-        R = local_rotations(prior.rotation, prior.tolerance_deg, cfg.prior_rotations, rng)
-        x_prior = sv.apply(prior.T_ct_from_cloud, c0[None])[0]
-        pos = np.flatnonzero(np.linalg.norm(X - x_prior, axis=1) <= prior.tolerance_mm + 0.5 * table.spacing_mm)
-        log_s_lo = np.log(prior.scale / prior.tolerance_scale)
-        log_s_hi = np.log(prior.scale * prior.tolerance_scale)
-    sup = np.flatnonzero(supported(P))
-    sub1 = sup[_spread_subset(d[sup], cfg.search_rays)]
-    e1 = np.einsum("rij,mj->rmi", R, d[sub1])
-    idx1 = cube_index(e1, table.n)
-    logL1 = np.log(L[sub1])
-    w1 = L[sub1] / np.median(L[sub1])
+        R = rotation_samples(rays.view, cfg.search_directions, cfg.search_rolls)
+        return R, np.arange(len(table.positions)), (np.log(cfg.min_scale), np.log(cfg.max_scale))
+    R = local_rotations(prior.rotation, prior.tolerance_deg, cfg.prior_rotations, rng)
+    x_prior = sv.apply(prior.T_ct_from_cloud, rays.c0[None])[0]
+    pos = np.flatnonzero(np.linalg.norm(table.positions - x_prior, axis=1) <= prior.tolerance_mm + 0.5 * table.spacing_mm)
+    return R, pos, (np.log(prior.scale / prior.tolerance_scale), np.log(prior.scale * prior.tolerance_scale))
+
+
+def _score_table(table, rays: _Rays, sup: np.ndarray, R: np.ndarray, pos: np.ndarray, log_s, cfg) -> np.ndarray:
+    """(K,2) (position index, rotation index) of the ``cfg.search_keep`` best hypotheses by the
+    table's depths along ``cfg.search_rays`` rays (robust agreement of their log scales), in
+    chunks of positions so that memory stays bounded."""
+    log_depth = np.log(table.depth_mm)
+    sub1 = sup[_spread_subset(rays.d[sup], cfg.search_rays)]
+    idx1 = cube_index(np.einsum("rij,mj->rmi", R, rays.d[sub1]), table.n)
+    logL1 = np.log(rays.L[sub1])
+    w1 = rays.L[sub1] / np.median(rays.L[sub1])
     keep_n = cfg.search_keep
     best_score = np.full(0, -np.inf)
     best_key = np.zeros((0, 2), np.int64)
@@ -219,7 +264,7 @@ def camera_search(points: np.ndarray, cameras: np.ndarray, target, space: FreeSp
         lr = log_depth[jj][:, idx1] - logL1  # (J, R, M) log scale of each ray
         med, cnt, dev = _robust_scale(lr, w1, cfg.search_log_tolerance)
         score = cnt - dev / cfg.search_log_tolerance
-        score = np.where((med >= log_s_lo) & (med <= log_s_hi), score, -np.inf).ravel()
+        score = np.where((med >= log_s[0]) & (med <= log_s[1]), score, -np.inf).ravel()
         if len(score) > keep_n:
             top = np.argpartition(-score, keep_n - 1)[:keep_n]
         else:
@@ -230,16 +275,17 @@ def camera_search(points: np.ndarray, cameras: np.ndarray, target, space: FreeSp
         if len(best_score) > keep_n:
             sel = np.argpartition(-best_score, keep_n - 1)[:keep_n]
             best_score, best_key = best_score[sel], best_key[sel]
-    evaluated = len(pos) * len(R)
-    best_key = best_key[np.isfinite(best_score)]
-    timings["score"] = time.perf_counter() - t0
-    if len(best_key) == 0:
-        return SearchResult([], evaluated, timings)
+    return best_key[np.isfinite(best_score)]
 
-    # exact rays, more of them, from the same positions
-    t0 = time.perf_counter()
+
+def _climb(table, space: FreeSpace, rays: _Rays, sup: np.ndarray, Xh: np.ndarray, Rh: np.ndarray, log_s, cfg,
+           rng: np.random.Generator):
+    """Exact rays (cast through the CT, ``cfg.search_rays_fine`` of them) from the table's best
+    hypotheses, then hill climbing off the grid: the table's positions and rotations are a few
+    mm and degrees apart, which is more than thin views tolerate. Returns (positions,
+    rotations, log scales, scores) of the ``cfg.search_climb`` best."""
+    d, L = rays.d, rays.L
     sub2 = sup[_spread_subset(d[sup], cfg.search_rays_fine)]
-    Xh, Rh = X[best_key[:, 0]], R[best_key[:, 1]]
     w2 = L[sub2] / np.median(L[sub2])
 
     def exact(Xq, Rq):
@@ -247,11 +293,9 @@ def camera_search(points: np.ndarray, cameras: np.ndarray, target, space: FreeSp
         depth = space.cast(np.repeat(Xq[:, None], len(sub2), 1), e2)
         lr = np.log(np.where(np.isfinite(depth), depth, 1e4)) - np.log(L[sub2])
         m, c, dv = _robust_scale(lr, w2, cfg.search_log_tolerance)
-        return m, np.where((m >= log_s_lo) & (m <= log_s_hi), c - dv / cfg.search_log_tolerance, -np.inf)
+        return m, np.where((m >= log_s[0]) & (m <= log_s[1]), c - dv / cfg.search_log_tolerance, -np.inf)
 
     med, score2 = exact(Xh, Rh)
-    # hill climbing off the grid: the table's positions and rotations are a few mm and
-    # degrees apart, which is more than thin views tolerate
     top = np.argsort(-score2)[: cfg.search_climb]
     Xh, Rh, med, score2 = Xh[top], Rh[top], med[top], score2[top]
     for rnd in range(cfg.search_climb_rounds):
@@ -263,15 +307,15 @@ def camera_search(points: np.ndarray, cameras: np.ndarray, target, space: FreeSp
         mq, sq = exact(Xq, Rq)
         better = sq > score2
         Xh[better], Rh[better], med[better], score2[better] = Xq[better], Rq[better], mq[better], sq[better]
-    n_verify, n_starts = (cfg.search_verify, cfg.search_starts) if prior is None else (cfg.prior_verify, cfg.prior_starts)
-    order = np.argsort(-score2)[:n_verify]
-    order = order[np.isfinite(score2[order])]
-    Ts = _similarity(Xh[order], np.exp(med[order]), Rh[order], c0)
-    timings["rays"] = time.perf_counter() - t0
+    return Xh, Rh, med, score2
 
-    # local refinement of the whole transforms together (a short trimmed ICP corrects the
-    # grid's position and rotation steps), then the camera path's free space
-    t0 = time.perf_counter()
+
+def _verify(P: np.ndarray, C: np.ndarray, Ts: np.ndarray, target, space: FreeSpace, log_s, cfg,
+            rng: np.random.Generator, threads: int | None):
+    """Local refinement of the whole transforms together (a short trimmed ICP corrects the
+    grid's position and rotation steps), then the camera path's free space: each camera
+    enclosed by the walls, the path between them free. Returns (poses, scores (-inf where the
+    free space or the scale fails), cloud RMS, cloud size in mm per pose)."""
     sub3 = rng.choice(len(P), size=min(len(P), cfg.search_verify_points), replace=False)
     s_h = np.cbrt(np.linalg.det(Ts[:, :3, :3]))
     Ts, rms_cloud = ini.batched_coarse_icp(P[sub3], target, Ts, s_h, iterations=cfg.search_icp_iterations,
@@ -279,29 +323,30 @@ def camera_search(points: np.ndarray, cameras: np.ndarray, target, space: FreeSp
                                            scale_range=1.5, threads=threads)
     s_h = np.cbrt(np.linalg.det(Ts[:, :3, :3]))
     size_cloud = float(np.sqrt(np.mean(np.sum((P - P.mean(axis=0)) ** 2, axis=1))))
-    size_mm = s_h * size_cloud
     cams = np.einsum("kij,nj->kni", Ts[:, :3, :3], C) + Ts[:, None, :3, 3]
-    # the camera path must lie in the air: each camera enclosed, the path free of walls
     free = np.ones(len(Ts), bool)
     if len(C) > 1:
         free &= ~space.blocked(cams[:, :-1].reshape(-1, 3), cams[:, 1:].reshape(-1, 3), 0.0).reshape(len(Ts), -1).any(axis=1)
     inside = space.enclosure(cams.reshape(-1, 3)).reshape(len(Ts), -1).min(axis=1) >= 0.5
-    ok_s = (s_h >= np.exp(log_s_lo)) & (s_h <= np.exp(log_s_hi))
+    ok_s = (s_h >= np.exp(log_s[0])) & (s_h <= np.exp(log_s[1]))
     score3 = np.where(free & inside & ok_s, -rms_cloud / size_cloud, -np.inf)
-    o3 = np.argsort(-score3)
-    if debug is not None:
-        debug.update(Ts=Ts[o3], score=score3[o3], rms=rms_cloud[o3], stage2=(Xh, Rh, med, score2))
-    timings["verify"] = time.perf_counter() - t0
+    return Ts, score3, rms_cloud, s_h * size_cloud
+
+
+def _distinct_hypotheses(P: np.ndarray, Ts: np.ndarray, score3: np.ndarray, order: np.ndarray, size_mm: np.ndarray,
+                         cfg, n_starts: int) -> list[Hypothesis]:
+    """Up to ``n_starts`` of the verified poses, best first, each farther than
+    ``cfg.search_distinct_fraction`` of the cloud's size from those before it."""
     hyps: list[Hypothesis] = []
     ref = P[ini.farthest_point_sample(P, 64)]
-    for i in o3:
+    for i in order:
         if not np.isfinite(score3[i]):
             break
         if all(ini.distinct(Ts[i], h.T_ct_from_cloud, ref, cfg.search_distinct_fraction * size_mm[i]) for h in hyps):
             hyps.append(Hypothesis(Ts[i], float(score3[i])))
         if len(hyps) >= n_starts:
             break
-    return SearchResult(hyps, evaluated, timings)
+    return hyps
 
 
 def bare_search(points: np.ndarray, target, cfg, *, prior: Prior | None = None, threads: int | None = None,

@@ -200,15 +200,49 @@ def run(
     ``keyframes`` (every keyframe name in time order) enables the placement check of
     time-neighbouring fragments (:func:`placement_checks`).
     """
-    from pipeline.ct.mesh_io import load_ct_mesh
+    t0 = time.perf_counter()
+    P, V, F, C, T_init, init_kind = _load_inputs(cfg, cloud, ct_mesh, units, cameras, init, landmarks)
     from pipeline.register.tree import build_tree
 
+    tree = build_tree(V, F)
+    t_load = time.perf_counter() - t0
+    target = None
+    if fragments:
+        from pipeline.register import matching as mt
+
+        target = mt.Target.from_mesh(V, F, tree, seed=cfg.seed)  # prepared once for every fragment
+    out_dir = Path(out_dir)
+    reg, data, aligned_path, reg_path = _register_one(cfg, P, C, V, F, tree, target, T_init, out_dir)
+    reg.timings["load"] = t_load
+    data["timings"] = reg.timings
+    data.update(cloud=str(cloud), ct_mesh=str(ct_mesh), init=init_kind, n_points=int(len(P)), n_faces=int(len(F)),
+                cameras=str(cameras) if C is not None else None, n_cameras=0 if C is None else int(len(C)))
+    frag_list: list[dict] = []
+    merged = None
+    if fragments:
+        frag_list, merged = _add_fragments(cfg, data, reg, fragments, V, F, tree, target, out_dir, cloud=cloud,
+                                           cameras=cameras, n_points=len(P), n_cameras=0 if C is None else len(C),
+                                           main_frames=main_frames, init_kind=init_kind, keyframes=keyframes)
+    reg_path = write_json(out_dir / "registration.json", data)
+    write_json(out_dir / "register.json", {k: v for k, v in data.items() if k != "history"})
+    if reg.success:
+        log.info("registered: scale %.4g, RMS %.3g mm, inliers %.0f%%, confidence %.2f", reg.scale, reg.rms_mm, 100 * reg.inlier_fraction, reg.confidence)
+    else:
+        log.warning("registration FAILED: %s", reg.failure_reason)
+    return RegisterResult(reg_path, aligned_path, reg.T_ct_from_cloud, reg.scale, reg.rms_mm, reg.inlier_fraction,
+                          reg.success, reg.confidence, reg.failure_reason, frag_list, merged)
+
+
+def _load_inputs(cfg: RegisterConfig, cloud: Path, ct_mesh: Path, units: str, cameras: Path | None,
+                 init: Path | None, landmarks: Path | None):
+    """(cloud points, CT vertices mm, faces, camera centres or None, initial transform or None,
+    what the start is: 'automatic', 'transform FILE' or 'landmarks FILE'), with the ct stage's
+    unit and sanity checks on the mesh (a mesh in metres is an error, not a failed fit)."""
+    from pipeline.ct.mesh_io import load_ct_mesh
     from pipeline.ct.stage import check_units
 
-    t0 = time.perf_counter()
     P = load_cloud(Path(cloud))
     V, F = load_ct_mesh(Path(ct_mesh), units)
-    # the ct stage's unit and sanity checks (a mesh in metres is an error, not a failed fit)
     for w in check_units(V.max(axis=0) - V.min(axis=0), units, str(ct_mesh)):
         log.warning("%s", w)
     C = None
@@ -226,38 +260,24 @@ def run(
         except ValueError as exc:
             raise InputError(f"{landmarks}: {exc} (landmarks must not be collinear)") from exc
         init_kind = f"landmarks {landmarks}"
-    tree = build_tree(V, F)
-    t_load = time.perf_counter() - t0
-    target = None
-    if fragments:
-        from pipeline.register import matching as mt
+    return P, V, F, C, T_init, init_kind
 
-        target = mt.Target.from_mesh(V, F, tree, seed=cfg.seed)  # prepared once for every fragment
-    out_dir = Path(out_dir)
-    reg, data, aligned_path, reg_path = _register_one(cfg, P, C, V, F, tree, target, T_init, out_dir)
-    reg.timings["load"] = t_load
-    data["timings"] = reg.timings
-    data.update(cloud=str(cloud), ct_mesh=str(ct_mesh), init=init_kind, n_points=int(len(P)), n_faces=int(len(F)),
-                cameras=str(cameras) if C is not None else None, n_cameras=0 if C is None else int(len(C)))
-    frag_list: list[dict] = []
-    merged = None
-    if fragments:
-        main = _fragment_summary(0, ".", reg, len(P), 0 if C is None else len(C), main_frames)
-        main["init"] = init_kind
-        frag_list, merged = register_fragments(cfg, fragments, V, F, tree, target, out_dir, main=(main, cloud, reg))
-        data["fragments"] = frag_list
-        if keyframes:
-            paths = [(0, cameras, reg)] + [(f.id, f.cameras, None) for f in fragments]
-            data["placement"] = placement_checks(frag_list, paths, keyframes)
-        data["merged_cloud"] = str(merged) if merged is not None else None
-    reg_path = write_json(out_dir / "registration.json", data)
-    write_json(out_dir / "register.json", {k: v for k, v in data.items() if k != "history"})
-    if reg.success:
-        log.info("registered: scale %.4g, RMS %.3g mm, inliers %.0f%%, confidence %.2f", reg.scale, reg.rms_mm, 100 * reg.inlier_fraction, reg.confidence)
-    else:
-        log.warning("registration FAILED: %s", reg.failure_reason)
-    return RegisterResult(reg_path, aligned_path, reg.T_ct_from_cloud, reg.scale, reg.rms_mm, reg.inlier_fraction,
-                          reg.success, reg.confidence, reg.failure_reason, frag_list, merged)
+
+def _add_fragments(cfg: RegisterConfig, data: dict, reg: Registration, fragments: list[FragmentInput], V, F, tree,
+                   target, out_dir: Path, *, cloud: Path, cameras: Path | None, n_points: int, n_cameras: int,
+                   main_frames: int, init_kind: str, keyframes: list[str] | None):
+    """Register the further fragments (the main cloud is fragment 0, already registered as
+    ``reg``) and add them, their placement checks and the merged cloud to ``data``; returns
+    (the fragments' summaries, the merged cloud's path or None)."""
+    main = _fragment_summary(0, ".", reg, n_points, n_cameras, main_frames)
+    main["init"] = init_kind
+    frag_list, merged = register_fragments(cfg, fragments, V, F, tree, target, out_dir, main=(main, cloud, reg))
+    data["fragments"] = frag_list
+    if keyframes:
+        paths = [(0, cameras, reg)] + [(f.id, f.cameras, None) for f in fragments]
+        data["placement"] = placement_checks(frag_list, paths, keyframes)
+    data["merged_cloud"] = str(merged) if merged is not None else None
+    return frag_list, merged
 
 
 def _register_one(cfg: RegisterConfig, P: np.ndarray, C: np.ndarray | None, V, F, tree, target, T_init,
