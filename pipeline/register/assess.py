@@ -100,9 +100,10 @@ def deformation_estimate_mm(inliers_mm: np.ndarray, normals: np.ndarray, residua
     Model: the deformation is a random field along the normals with a Gaussian covariance of
     correlation length L = ``assess_deformation_correlation_mm`` and RMS sigma; the pose absorbs
     the part of it in the span of the 7 point-to-plane Jacobian columns, the rest stays in the
-    residual. The smooth part of the residual is measured by averaging the signed residuals over
-    discs of radius L/4 (less the noise variance that each average keeps, which makes the
-    estimate insensitive to the noise level's own error, plus twice that part's own spread);
+    residual. The smooth part of the residual is measured by the median of the signed residuals
+    over discs of radius L/4, less the white variance that each median keeps (from the
+    residuals' own robust spread in the disc: noise, and outliers near a wall), plus twice that
+    part's own spread;
     its energy is sigma^2 x tr(M), with
     M = (I - P) K (I - P) on up to ``max_points`` inliers. sigma^2 gets the upper bound at
     ``assess_deformation_confidence`` from a chi-square of tr(M)^2 / tr(M^2) degrees of freedom
@@ -125,8 +126,12 @@ def deformation_estimate_mm(inliers_mm: np.ndarray, normals: np.ndarray, residua
     k = np.linspace(0, len(P) - 1, min(max_points, len(P))).astype(np.int64)
     discs = cKDTree(P).query_ball_point(P[k], L / 4)
     count = np.array([len(b) for b in discs], np.float64)
-    smooth = np.array([res[b].mean() for b in discs])
-    noise_part = float(np.sum(noise_mm ** 2 / count))
+    # each disc's median (outliers that fell near a wall do not move it) and the white part it
+    # keeps: pi/2 x the residuals' own robust spread in the disc over their count (the noise
+    # level stated for the cloud is not needed, nor trusted)
+    smooth = np.array([np.median(res[b]) for b in discs])
+    mad = np.array([np.median(np.abs(res[b] - m)) if len(b) > 1 else noise_mm / 1.4826 for b, m in zip(discs, smooth)])
+    noise_part = float(np.sum(np.pi / 2 * (1.4826 * mad) ** 2 / count))
     # the noise part has a spread of its own (~ sqrt(2 / independent discs) of it): two of
     # those are added, so that a residual at the noise on a view of few discs bounds nothing
     spread = np.sqrt(2.0 / max(1.0, len(P) / float(count.mean()))) * noise_part

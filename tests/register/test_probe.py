@@ -127,9 +127,14 @@ def test_deformation_estimate_follows_the_residuals():
     # in between: more smooth residual, more deformation, and the bound is above the field's RMS
     a, b = deformation_estimate_mm(X, N, noise + field(0.06), 0.1, cfg), deformation_estimate_mm(X, N, noise + field(0.1), 0.1, cfg)
     assert 0.06 <= a < b <= hi and b >= 0.1
-    # a noise level stated 20 % too high or too low changes it little (the discs average the noise out)
-    for wrong in (0.08, 0.12):
-        assert deformation_estimate_mm(X, N, noise + field(0.1), wrong, cfg) == pytest.approx(b, rel=0.1)
+    # the stated noise level does not matter (the discs measure the white part themselves), and
+    # 2 % of points spread evenly within 1 mm of the surface (outliers near a wall) add nothing smooth
+    for wrong in (0.05, 0.2):
+        assert deformation_estimate_mm(X, N, noise, wrong, cfg) == pytest.approx(lo)
+    near = noise.copy()
+    pick = rng.choice(n, n // 50, replace=False)
+    near[pick] = rng.uniform(-1, 1, len(pick))
+    assert deformation_estimate_mm(X, N, near, 0.1, cfg) == pytest.approx(lo)
     # a view of 6 mm across, a fraction of one correlation patch: the pose absorbs a deformation,
     # the residual says nothing, and the bound is the allowance's
     assert deformation_estimate_mm(X / 10, N, noise, 0.1, cfg) == pytest.approx(hi)
