@@ -100,10 +100,10 @@ def deformation_estimate_mm(inliers_mm: np.ndarray, normals: np.ndarray, residua
     Model: the deformation is a random field along the normals with a Gaussian covariance of
     correlation length L = ``assess_deformation_correlation_mm`` and RMS sigma; the pose absorbs
     the part of it in the span of the 7 point-to-plane Jacobian columns, the rest stays in the
-    residual. The smooth part of the residual is measured by the median of the signed residuals
-    over discs of radius L/4, less the white variance that each median keeps (from the
-    residuals' own robust spread in the disc: noise, and outliers near a wall), plus twice that
-    part's own spread;
+    residual. The smooth part of the residual is measured by the mean of the signed residuals
+    (cut at 3 robust sigmas: outliers near a wall) over discs of radius L/4, less the white
+    variance that each mean keeps (the residuals' own variance in the disc over their count),
+    plus twice that part's own spread;
     its energy is sigma^2 x tr(M), with
     M = (I - P) K (I - P) on up to ``max_points`` inliers. sigma^2 gets the upper bound at
     ``assess_deformation_confidence`` from a chi-square of tr(M)^2 / tr(M^2) degrees of freedom
@@ -119,6 +119,14 @@ def deformation_estimate_mm(inliers_mm: np.ndarray, normals: np.ndarray, residua
         return hi
     res = np.asarray(residuals_mm, np.float64)
     nrm = np.asarray(normals, np.float64)
+    # outliers that fell near a wall (within the inlier threshold) are not deformation: a cut at
+    # 3 robust sigmas of the residuals keeps the surface and any smooth field that spreads them
+    mid = float(np.median(res))
+    spread_r = 1.4826 * float(np.median(np.abs(res - mid)))
+    if spread_r > 0:
+        keep = np.abs(res - mid) <= 3.0 * spread_r
+        if keep.sum() >= 16:
+            P, res, nrm = P[keep], res[keep], nrm[keep]
     if len(P) > max_disc_points:  # the discs' averages need density, not every point of a dense cloud
         keep = np.linspace(0, len(P) - 1, max_disc_points).astype(np.int64)
         P, res, nrm = P[keep], res[keep], nrm[keep]
@@ -126,12 +134,11 @@ def deformation_estimate_mm(inliers_mm: np.ndarray, normals: np.ndarray, residua
     k = np.linspace(0, len(P) - 1, min(max_points, len(P))).astype(np.int64)
     discs = cKDTree(P).query_ball_point(P[k], L / 4)
     count = np.array([len(b) for b in discs], np.float64)
-    # each disc's median (outliers that fell near a wall do not move it) and the white part it
-    # keeps: pi/2 x the residuals' own robust spread in the disc over their count (the noise
-    # level stated for the cloud is not needed, nor trusted)
-    smooth = np.array([np.median(res[b]) for b in discs])
-    mad = np.array([np.median(np.abs(res[b] - m)) if len(b) > 1 else noise_mm / 1.4826 for b, m in zip(discs, smooth)])
-    noise_part = float(np.sum(np.pi / 2 * (1.4826 * mad) ** 2 / count))
+    # each disc's mean and the white part it keeps: the residuals' own variance in the disc over
+    # their count (the noise level stated for the cloud is not needed, nor trusted)
+    smooth = np.array([res[b].mean() for b in discs])
+    white = np.array([res[b].var(ddof=1) if len(b) > 1 else noise_mm ** 2 for b in discs])
+    noise_part = float(np.sum(white / count))
     # the noise part has a spread of its own (~ sqrt(2 / independent discs) of it): two of
     # those are added, so that a residual at the noise on a view of few discs bounds nothing
     spread = np.sqrt(2.0 / max(1.0, len(P) / float(count.mean()))) * noise_part
