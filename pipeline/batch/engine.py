@@ -272,11 +272,15 @@ def _submit(cl, cohort: Cohort, stages: dict[str, list[str]], out: Path, opts: B
 
 
 def _task_result(f, case: str, stage: str) -> TaskResult:
-    """What a finished future did: its task's own result, or ``crashed`` with the exception."""
-    if f.status == "finished":
+    """What a finished future did: its task's own result, or ``crashed`` with the exception.
+
+    ``f.result()``, not the future's status: a worker killed after a task finished loses the
+    result it held, and the scheduler computes it again; the status then reads "pending" for a
+    task that did not fail, and the result is still to come."""
+    try:
         return _result_from(case, stage, f.result())
-    exc = f.exception()  # crashed through every retry (or an upstream crash propagated)
-    return TaskResult(case, stage, "crashed", error=f"{type(exc).__name__}: {exc}")
+    except Exception as exc:  # crashed through every retry (or an upstream crash propagated)
+        return TaskResult(case, stage, "crashed", error=f"{type(exc).__name__}: {exc}")
 
 
 def _wait_all(futures: dict[Any, tuple[str, str]], tracker: _Tracker, on_update: Callable[[_Tracker], None] | None,
