@@ -621,6 +621,19 @@ register:
   search_distinct_fraction: 0.05
   # Distinct starts refined by ICP (the runner-up gives the margin).
   search_starts: 12
+  # Without a prior: when the verdict fails on the fit itself (residuals, free space, margin,
+  # convergence; not on observability alone), search once more with the ``search_retry_*``
+  # settings and another seed, and judge the best start of both searches.
+  search_retry: true
+  # The second search's viewing directions (``search_directions``).
+  search_retry_directions: 240
+  # The second search's rolls per direction (``search_rolls``).
+  search_retry_rolls: 24
+  # The second search's hypotheses kept from the table scoring (``search_keep``).
+  search_retry_keep: 16000
+  # The second search's log-scale tolerance (``search_log_tolerance``): wider, for a view whose
+  # true pose the table, a few mm and degrees off, scores at the edge of the first's.
+  search_retry_log_tolerance: 0.15
   # Rotations sampled within the prior's rotation tolerance.
   prior_rotations: 500
   # With a prior: hypotheses verified by the batched ICP and the free-space test (the
@@ -671,6 +684,11 @@ register:
   assess_inlier_sigmas: 3.0
   # A result whose inlier RMS exceeds this multiple of the expected residual fails.
   assess_max_rms_ratio: 1.5
+  # The registered cloud's RMS radius must be at least this multiple of its expected residual:
+  # a cloud shrunk to the size of its own noise and deformation allowance fits any wall (a wrong
+  # scale 1 % of the true one fits better than the true pose). Endoscope views of 20-2000 mm^2
+  # are 6-80x at the default allowance.
+  assess_min_size_ratio: 3.0
   # With camera centres: a result where fewer inliers are visible from a camera (no CT wall in
   # between) fails.
   assess_min_visible_fraction: 0.9

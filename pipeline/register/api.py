@@ -8,7 +8,7 @@ warm-started closest points, then an honest assessment (success, confidence, fai
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -17,7 +17,7 @@ from pipeline.register import init as ini
 from pipeline.register import matching as mt
 from pipeline.register import solvers as sv
 from pipeline.register.config import RegisterConfig
-from pipeline.register.assess import assess_pose, cloud_noise, fit_terms
+from pipeline.register.assess import assess_pose, cloud_noise, compared_score, fit_terms, rank_by_common_band
 from pipeline.register.freespace import FreeSpace
 from pipeline.register.icp import IcpOptions, fine_options, run_icp
 from pipeline.register.probe import ProbeResult, probe_weak_modes
@@ -418,10 +418,12 @@ def _probe(P_ref: np.ndarray, T: np.ndarray, target: mt.Target, cfg: RegisterCon
            cameras=None, threads: int | None = None) -> ProbeResult:
     """Neighbouring minima along the weak directions of the fit at ``T`` (:mod:`~.probe`)."""
 
-    def score(Tq):
+    f_T = fit_terms(P_ref, T, target, cfg, noise, space=space, cameras=cameras, threads=threads, observability=False)
+
+    def score(Tq):  # on T's residual band in cloud units (the probe's steps change the scale)
         f = fit_terms(P_ref, Tq, target, cfg, noise, space=space, cameras=cameras, threads=threads, observability=False)
         inl = f["inliers"]
-        return f["fit_score"], sv.apply(Tq, P_ref[inl]), target.face_normals[f["faces"][inl]]
+        return compared_score(f, f_T), sv.apply(Tq, P_ref[inl]), target.face_normals[f["faces"][inl]]
 
     return probe_weak_modes(P_ref, T, target, cfg, score,
                             lambda Tq: run_icp(P_ref, target, Tq, fine_options(cfg, Tq, threads)).T)
@@ -440,25 +442,65 @@ def refine_pose(P: np.ndarray, target: mt.Target, T_start: np.ndarray, cfg: Regi
     return fine.T, converged, reason, iterations, history, {"fine": time.perf_counter() - t0, "fine_cpu": time.process_time() - c0}
 
 
+#: verdict checks that only say how far the data pin the pose down: a second search cannot help
+_OBSERVABILITY_CHECKS = ("observability", "predicted_error")
+
+
 def _register_with_cameras(P, C, target, vertices, faces, cfg: RegisterConfig, *, prior, space, threads, rng,
                            t_start) -> Registration:
-    """Search with the camera centres, refine the distinct starts, assess the best against them."""
+    """Search with the camera centres, refine the distinct starts, assess the best against them;
+    when the verdict fails on the fit itself, search once more, finer, and judge the best of both."""
     timings: dict[str, float] = {}
     if space is None:
         space = getattr(target, "_free_space", None) or FreeSpace(vertices, faces)
         target._free_space = space  # built once per mesh (the lumen table is cached on it)
+    noise = cloud_noise(P, seed=cfg.seed)
+    P_ref = P[subsample_indices(len(P), cfg.refine_points, rng)]
+    res, refined = _search_and_refine(P, C, P_ref, target, space, cfg, noise, prior=prior, threads=threads,
+                                      seed=cfg.seed, timings=timings)
+    T, v, fit = _judge(P, C, P_ref, refined, target, space, cfg, noise, threads=threads, rng=rng, timings=timings)
+    candidates = res.evaluated
+    if cfg.search_retry and prior is None and any(k not in _OBSERVABILITY_CHECKS for k, _ in v.failures):
+        # the fit fails on its residuals, free space, margin or convergence: the grid search
+        # likely missed the true pose's basin (its table scores it a few mm and degrees off)
+        cfg2 = replace(cfg, search_directions=cfg.search_retry_directions, search_rolls=cfg.search_retry_rolls,
+                       search_keep=cfg.search_retry_keep, search_log_tolerance=cfg.search_retry_log_tolerance)
+        t2: dict[str, float] = {}
+        res2, refined2 = _search_and_refine(P, C, P_ref, target, space, cfg2, noise, prior=None, threads=threads,
+                                            seed=cfg.seed + 1, timings=t2)
+        both = refined + refined2
+        both = [both[k] for k in rank_by_common_band([f for f, _ in both])]
+        T, v, fit = _judge(P, C, P_ref, both, target, space, cfg, noise, threads=threads, rng=rng, timings=t2)
+        timings.update({f"retry_{k}": x for k, x in t2.items()})
+        candidates += res2.evaluated
+    timings["total"] = time.perf_counter() - t_start
+    scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
+    converged, reason, iterations, history = fit
+    reg = Registration(
+        T_ct_from_cloud=T, scale=scale, rms_mm=v.rms_mm, inlier_fraction=v.inlier_fraction,
+        inlier_threshold_mm=v.inlier_threshold_mm, iterations=iterations, converged=converged, reason=reason,
+        success=v.success, confidence=v.confidence, failure_reason=v.failure_reason,
+        history=history, timings=timings, candidates=candidates, relative_rms=v.relative_rms,
+        margin=v.margin, eig_ratio=v.eig_ratio, expected_rms_mm=v.expected_rms_mm,
+        visible_fraction=v.visible_fraction, search="cameras+prior" if prior is not None else "cameras",
+        predicted_error_mm=v.predicted_error_mm,
+    )
+    log.debug("registration: %s", {k: val for k, val in reg.to_json().items() if k != "history"})
+    return reg
+
+
+def _search_and_refine(P, C, P_ref, target, space, cfg: RegisterConfig, noise: float, *, prior, threads, seed: int,
+                       timings: dict) -> tuple:
+    """The camera search's distinct starts, each refined a little: (search result, [(fit terms,
+    ICP result)] best first on a common residual band)."""
     t0 = time.perf_counter()
-    res = camera_search(P, C, target, space, cfg, prior=prior, threads=threads, seed=cfg.seed)
+    res = camera_search(P, C, target, space, cfg, prior=prior, threads=threads, seed=seed)
     timings["search"] = time.perf_counter() - t0
     timings.update({f"search_{k}": v for k, v in res.timings.items()})
     starts = [h.T_ct_from_cloud for h in res.hypotheses]
     if not starts:  # no hypothesis put the cameras in the lumen: the bare search still gives a pose
-        starts = [h.T_ct_from_cloud for h in bare_search(P, target, cfg, prior=prior, threads=threads, seed=cfg.seed).hypotheses]
-    # refine every distinct start a little, rank by the assessment's fit score
+        starts = [h.T_ct_from_cloud for h in bare_search(P, target, cfg, prior=prior, threads=threads, seed=seed).hypotheses]
     t0 = time.perf_counter()
-    noise = cloud_noise(P, seed=cfg.seed)
-    idx_ref = subsample_indices(len(P), cfg.refine_points, rng)
-    P_ref = P[idx_ref]
     refined = []
     for T in starts:
         # the search's scale comes from the rays' depths (robust): the refinement may correct
@@ -467,10 +509,16 @@ def _register_with_cameras(P, C, target, vertices, faces, cfg: RegisterConfig, *
         opts = _refine_options(cfg, threads)
         opts.scale_bounds = (s0 / cfg.refine_scale_range, s0 * cfg.refine_scale_range)
         out = run_icp(P_ref, target, T, opts)
-        f = fit_terms(P_ref, out.T, target, cfg, noise, space=space, cameras=C, threads=threads, observability=False)
-        refined.append((f["fit_score"], out))
-    refined.sort(key=lambda r: -r[0])
+        refined.append((fit_terms(P_ref, out.T, target, cfg, noise, space=space, cameras=C, threads=threads, observability=False), out))
     timings["refine"] = time.perf_counter() - t0
+    return res, [refined[k] for k in rank_by_common_band([f for f, _ in refined])]
+
+
+def _judge(P, C, P_ref, refined: list, target, space, cfg: RegisterConfig, noise: float, *, threads, rng,
+           timings: dict) -> tuple:
+    """Fine ICP of the best refined start, the probe of its weak directions, then the verdict
+    against the other starts: (T_ct_from_cloud, assessment, (converged, reason, iterations,
+    history))."""
     best = refined[0][1]
     T, converged, reason, iterations, history, t_fine = refine_pose(P, target, best.T, cfg, threads=threads, rng=rng)
     timings.update(t_fine)
@@ -499,16 +547,4 @@ def _register_with_cameras(P, C, target, vertices, faces, cfg: RegisterConfig, *
     v = assess_pose(P_ref, T, target, cfg, space=space, cameras=C, alternatives=alternatives + probe.alternatives,
                     converged=converged, reason=reason, noise_cloud=noise, threads=threads)
     timings["assess"] = time.perf_counter() - t0
-    timings["total"] = time.perf_counter() - t_start
-    scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
-    reg = Registration(
-        T_ct_from_cloud=T, scale=scale, rms_mm=v.rms_mm, inlier_fraction=v.inlier_fraction,
-        inlier_threshold_mm=v.inlier_threshold_mm, iterations=iterations, converged=converged, reason=reason,
-        success=v.success, confidence=v.confidence, failure_reason=v.failure_reason,
-        history=best.history + history, timings=timings, candidates=res.evaluated, relative_rms=v.relative_rms,
-        margin=v.margin, eig_ratio=v.eig_ratio, expected_rms_mm=v.expected_rms_mm,
-        visible_fraction=v.visible_fraction, search="cameras+prior" if prior is not None else "cameras",
-        predicted_error_mm=v.predicted_error_mm,
-    )
-    log.debug("registration: %s", {k: val for k, val in reg.to_json().items() if k != "history"})
-    return reg
+    return T, v, (converged, reason, iterations, best.history + history)

@@ -218,8 +218,9 @@ def fit_terms(points: np.ndarray, T: np.ndarray, target, cfg, noise_cloud: float
     inl = dist <= thr
     rms = float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else np.inf
     median = float(np.median(dist[inl])) if inl.any() else np.inf
+    size_ratio = float(np.sqrt(np.mean(np.sum((X - X.mean(axis=0)) ** 2, axis=1)))) / max(expected, 1e-300)
     out = dict(dist=dist, faces=faces, inliers=inl, threshold_mm=thr, expected_rms_mm=expected, noise_mm=noise_mm, rms_mm=rms,
-               median_mm=median,
+               median_mm=median, size_ratio=size_ratio,
                inlier_fraction=float(inl.mean()), visible_fraction=1.0, cameras_in_lumen=True, scale=s)
     if space is not None and cameras is not None and len(cameras) and inl.any():
         cams = sv.apply(T, np.asarray(cameras, np.float64).reshape(-1, 3))
@@ -237,15 +238,46 @@ def fit_terms(points: np.ndarray, T: np.ndarray, target, cfg, noise_cloud: float
             seen |= ~space.blocked(c, X[idx], thr + 0.02 * np.linalg.norm(X[idx] - c, axis=1).max())
         out["visible_fraction"] = float(seen.mean())
     # continuous fit score in [0, 1]: a kernel of the residuals (1 at 0, 0 beyond the inlier
-    # threshold) times the visible fraction, 0 with a camera outside the lumen
+    # threshold) times the visible fraction, 0 with a camera outside the lumen or a cloud too
+    # small for its residual allowance to tell shapes apart
     kern = float(np.mean(np.maximum(0.0, 1.0 - (dist / thr) ** 2)))
-    out["fit_score"] = kern * out["visible_fraction"] * float(out["cameras_in_lumen"])
+    out["big_enough"] = size_ratio >= cfg.assess_min_size_ratio
+    out["fit_score"] = kern * out["visible_fraction"] * float(out["cameras_in_lumen"]) * float(out["big_enough"])
     if observability:
         out.update(_observability_terms(X[inl], target.face_normals[faces[inl]], np.asarray(r.points)[inl], noise_mm, cfg))
     c = X[inl].mean(axis=0) if inl.any() else X.mean(axis=0)
     rad = float(np.sqrt(np.mean(np.sum((X[inl] - c) ** 2, axis=1)))) if inl.sum() > 3 else 0.0
     out["relative_rms"] = rms / max(rad, 1e-300)
     return out
+
+
+def fit_score_at(f: dict, threshold_mm: float) -> float:
+    """The fit score of :func:`fit_terms`' ``f`` with the residual kernel cut at ``threshold_mm``."""
+    kern = float(np.mean(np.maximum(0.0, 1.0 - (f["dist"] / max(threshold_mm, 1e-300)) ** 2)))
+    return kern * f["visible_fraction"] * float(f["cameras_in_lumen"]) * float(f["big_enough"])
+
+
+def compared_score(f: dict, f_ref: dict) -> float:
+    """The fit score of ``f`` on the residual band of ``f_ref`` in cloud units: its threshold is
+    the reference's scaled by the ratio of their scales. Poses of different scales compete on how
+    well the CT's shape matches the cloud's; each on its own threshold (whose deformation
+    allowance is fixed in mm), a cloud shrunk to a sixth of its size fits a wrong wall better
+    than the true pose fits the right one."""
+    return fit_score_at(f, f_ref["threshold_mm"] * f["scale"] / max(f_ref["scale"], 1e-300))
+
+
+def rank_by_common_band(fits: list[dict], rounds: int = 3) -> np.ndarray:
+    """Order (best first) of the poses whose :func:`fit_terms` are ``fits``, all scored on the
+    band of the best (:func:`compared_score`); the best is found again on its own band until it
+    stays (a fixed point within ``rounds``)."""
+    best = int(np.argmax([f["fit_score"] for f in fits]))
+    for _ in range(rounds):
+        scores = np.array([compared_score(f, fits[best]) for f in fits])
+        new = int(np.argmax(scores))
+        if new == best:
+            break
+        best = new
+    return np.argsort(-scores, kind="stable")
 
 
 def _observability_terms(X_mm: np.ndarray, normals: np.ndarray, closest_mm: np.ndarray, noise_mm: float, cfg) -> dict:
@@ -275,8 +307,10 @@ def on_the_flank(points: np.ndarray, T: np.ndarray, T_alt: np.ndarray, target, c
     P = np.asarray(points, np.float64)
     ref = P[:: max(1, len(P) // 256)]
 
-    def kernel(Tq):
-        return fit_terms(P, Tq, target, cfg, noise_cloud, threads=threads, observability=False)["fit_score"]
+    f_T = fit_terms(P, T, target, cfg, noise_cloud, threads=threads, observability=False)
+
+    def kernel(Tq):  # on T's residual band in cloud units: the walk changes the scale too
+        return compared_score(fit_terms(P, Tq, target, cfg, noise_cloud, threads=threads, observability=False), f_T)
 
     D = T_alt @ np.linalg.inv(T)  # CT frame: T_alt = D T
     s = float(np.cbrt(np.linalg.det(D[:3, :3])))
@@ -316,6 +350,10 @@ def _residual_failures(f: dict, cfg, *, with_cameras: bool) -> list[tuple[str, s
         out.append(("relative_rms", f"RMS is {f['relative_rms']:.3f} of the cloud radius > {cfg.max_relative_rms}"))
     if not (cfg.min_scale <= f["scale"] <= cfg.max_scale):
         out.append(("scale", f"scale {f['scale']:.3g} outside [{cfg.min_scale}, {cfg.max_scale}]"))
+    if not (f["size_ratio"] >= cfg.assess_min_size_ratio):
+        out.append(("size", f"the cloud registers {f['size_ratio'] * f['expected_rms_mm']:.2g} mm across (RMS radius), under "
+                            f"{cfg.assess_min_size_ratio:g} x its expected residual {f['expected_rms_mm']:.2g} mm: "
+                            "a cloud this small fits any wall (scale {:.3g})".format(f["scale"])))
     if not f["cameras_in_lumen"]:
         out.append(("cameras_in_lumen", "free space: a camera lies outside the CT lumen or behind a wall"))
     if f["visible_fraction"] < cfg.assess_min_visible_fraction:
@@ -352,7 +390,8 @@ def _margin(P: np.ndarray, T: np.ndarray, ref: np.ndarray, f: dict, alternatives
         if np.sqrt(np.mean(np.sum(d * d, axis=1))) <= cfg.assess_distinct_mm:
             continue
         fa = fit_terms(P, Ta, target, cfg, noise_cloud, space=space, cameras=cameras, threads=threads, observability=False)
-        m = (f["fit_score"] - fa["fit_score"]) / max(f["fit_score"], fa["fit_score"], 1e-300)
+        score_a = compared_score(fa, f)
+        m = (f["fit_score"] - score_a) / max(f["fit_score"], score_a, 1e-300)
         if m < cfg.assess_min_margin and on_the_flank(P, T, Ta, target, cfg, noise_cloud, threads=threads):
             flank += 1  # not a minimum of its own: how far along its slope the pose may lie is the predicted error's
             continue

@@ -12,7 +12,7 @@ import pytest
 from pipeline.errors import InputError
 from pipeline.register import solvers as sv
 from pipeline.register.api import register_points
-from pipeline.register.assess import assess_pose, cloud_noise
+from pipeline.register.assess import assess_pose, cloud_noise, compared_score, fit_terms
 from pipeline.register.config import RegisterConfig
 from pipeline.register.freespace import FreeSpace, cube_directions, cube_index
 from pipeline.register.matching import Target
@@ -197,6 +197,59 @@ def test_verdict_median_check_fails_residuals_spread_up_to_the_threshold(airway)
     assert a.rms_mm <= cfg.assess_max_rms_ratio * a.expected_rms_mm  # the RMS test alone passes it
     assert not a.success and "inlier median" in a.failure_reason
     assert assess_pose(v.points, v.T_ct_from_cloud, target, cfg, space=space, cameras=v.cameras_cloud).success
+
+
+def _plane_target(half_mm: float = 40.0, n: int = 41) -> Target:
+    g = np.linspace(-half_mm, half_mm, n)
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    V = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1)
+    i = np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None]
+    i = i.ravel()
+    F = np.concatenate([np.stack([i, i + n, i + 1], 1), np.stack([i + 1, i + n, i + n + 1], 1)])
+    return Target.from_mesh(V, F)
+
+
+def test_fit_scores_of_different_scales_compare_on_one_band():
+    """A noisy planar patch with outliers on a plane: scale is unobservable there, yet on each
+    pose's own threshold (its deformation allowance fixed in mm) the cloud shrunk to a quarter fits
+    better, as a shrunken cloud fits a wrong wall better than the true pose fits the right one.
+    On the true pose's band in cloud units the two tie; shrunk to 2 % it fails the size check."""
+    rng = np.random.default_rng(0)
+    target = _plane_target()
+    xy = rng.uniform(-10, 10, size=(3000, 2))
+    z = rng.normal(scale=0.1, size=3000)
+    out = rng.random(3000) < 0.15
+    z[out] += rng.choice([-1, 1], out.sum()) * rng.uniform(0.6, 3.0, out.sum())
+    P = np.column_stack([xy, z])
+    cfg = RegisterConfig()
+    noise = cloud_noise(P)
+
+    def shrunk(f):
+        T = np.diag([f, f, f, 1.0])
+        return fit_terms(P, T, target, cfg, noise, observability=False)
+
+    f_true, f_small, f_tiny = shrunk(1.0), shrunk(0.25), shrunk(0.02)
+    assert f_small["fit_score"] > f_true["fit_score"] + 0.05  # the bias of one's own band
+    assert abs(compared_score(f_small, f_true) - f_true["fit_score"]) < 1e-9
+    assert abs(compared_score(f_true, f_true) - f_true["fit_score"]) < 1e-12
+    assert f_tiny["fit_score"] == 0.0 and f_tiny["size_ratio"] < cfg.assess_min_size_ratio
+    a = assess_pose(P, np.diag([0.02, 0.02, 0.02, 1.0]), target, cfg)
+    assert not a.success and "a cloud this small fits any wall" in a.failure_reason
+
+
+def test_second_search_recovers_a_pose_the_first_missed(airway):
+    """A first search too coarse to find the pose (4 directions x 2 rolls) fails on the fit;
+    the second, finer one (on by default) finds it and the verdict passes."""
+    V, F, target, space, maker = airway
+    v = _observable_view(maker, 2, min_eig=0.03)
+    cfg = RegisterConfig(threads=2, search_positions=800, search_directions=4, search_rolls=2, search_keep=200,
+                         search_climb=100, search_retry_directions=60, search_retry_rolls=10, search_retry_keep=2000)
+    first = camera_search(v.points, v.cameras_cloud, target, space, cfg, threads=2)
+    assert min(registration_errors_mm(h.T_ct_from_cloud, v)[0] for h in first.hypotheses) > 5.0
+    reg = register_points(v.points, target.tree, V, F, cfg, target=target, cameras=v.cameras_cloud, space=space)
+    err, err_cam = registration_errors_mm(reg.T_ct_from_cloud, v)
+    assert "retry_search" in reg.timings
+    assert reg.success and err <= 0.5 and err_cam <= 0.5, (err, err_cam, reg.failure_reason)
 
 
 def test_unobservable_view_is_flagged():
