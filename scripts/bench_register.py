@@ -19,8 +19,8 @@ googletest from GitHub, which this machine cannot reach.
 Error = RMS over the view's true surface points of |T_est x - T_true x| (and at the camera
 centres); success = error <= 0.5 mm. A false success is ``success=True`` with error > 0.5 mm.
 
-    OMP_NUM_THREADS=2 nice -n 10 python scripts/bench_register.py --views 12 --targets airway nasal \
-        --json benchmarks/register.json
+    OMP_NUM_THREADS=2 python scripts/bench_register.py --views 100 --targets airway --seed 10 --no-peers \
+        --json benchmarks/register_airway100.json
 
 Prints a table and one JSON line (versions, commit, settings, per-bin results, per-view rows).
 """

@@ -296,7 +296,17 @@ def _add_flow_matches(db, cfg: SfmConfig, tracks: flow_tracks.FlowTracks, ids: l
     return {"flow_raw_matches": added, "flow_mean_track_length": tracks.mean_track_length(),
             "flow_keypoints_per_frame": float(np.mean([len(k) for k in tracks.keypoints])),
             "flow_survival_median": float(np.median(tracks.survived)) if tracks.survived else 0.0,
-            "flow_fb_error_median_px": float(np.nanmedian(tracks.fb_error_px)) if tracks.fb_error_px else 0.0}
+            "flow_fb_error_median_px": _nanmedian(tracks.fb_error_px)}
+
+
+def _nanmedian(x) -> float:
+    """Median of the finite values: 0.0 for no values, NaN for no finite one (without numpy's
+    all-NaN warning)."""
+    a = np.asarray(x, np.float64)
+    if a.size == 0:
+        return 0.0
+    a = a[np.isfinite(a)]
+    return float(np.median(a)) if len(a) else float("nan")
 
 
 def _write_model(rec, names_all: list[str], dropped: dict[str, str], folder: Path) -> tuple[Path, Path, list[dict]]:
