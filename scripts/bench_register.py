@@ -209,8 +209,9 @@ def main() -> int:
 
             if not args.no_auto:
                 run("auto", lambda: register_points(v.points, target.tree, V, F, cfg, target=target, cameras=v.cameras_cloud, space=space))
+            # the prior is drawn whether it runs or not: the views that follow stay the same
+            pr = Prior(_prior(v, rng), cfg.init_tolerance_mm, cfg.init_tolerance_deg, cfg.init_tolerance_scale)
             if not args.no_prior:
-                pr = Prior(_prior(v, rng), cfg.init_tolerance_mm, cfg.init_tolerance_deg, cfg.init_tolerance_scale)
                 run("prior", lambda: register_points(v.points, target.tree, V, F, cfg, target=target, cameras=v.cameras_cloud,
                                                      space=space, prior=pr))
             if args.bare:
