@@ -458,7 +458,8 @@ def _register_with_cameras(P, C, target, vertices, faces, cfg: RegisterConfig, *
     P_ref = P[subsample_indices(len(P), cfg.refine_points, rng)]
     res, refined = _search_and_refine(P, C, P_ref, target, space, cfg, noise, prior=prior, threads=threads,
                                       seed=cfg.seed, timings=timings)
-    T, v, fit = _judge(P, C, P_ref, refined, target, space, cfg, noise, threads=threads, rng=rng, timings=timings)
+    memo: dict = {}
+    T, v, fit = _judge(P, C, P_ref, refined, target, space, cfg, noise, threads=threads, rng=rng, timings=timings, memo=memo)
     candidates = res.evaluated
     if cfg.search_retry and prior is None and any(k not in _OBSERVABILITY_CHECKS for k, _ in v.failures):
         # the fit fails on its residuals, free space, margin or convergence: the grid search
@@ -470,7 +471,7 @@ def _register_with_cameras(P, C, target, vertices, faces, cfg: RegisterConfig, *
                                             seed=cfg.seed + 1, timings=t2)
         both = refined + refined2
         both = [both[k] for k in rank_by_common_band([f for f, _ in both])]
-        T, v, fit = _judge(P, C, P_ref, both, target, space, cfg, noise, threads=threads, rng=rng, timings=t2)
+        T, v, fit = _judge(P, C, P_ref, both, target, space, cfg, noise, threads=threads, rng=rng, timings=t2, memo=memo)
         timings.update({f"retry_{k}": x for k, x in t2.items()})
         candidates += res2.evaluated
     timings["total"] = time.perf_counter() - t_start
@@ -515,19 +516,26 @@ def _search_and_refine(P, C, P_ref, target, space, cfg: RegisterConfig, noise: f
 
 
 def _judge(P, C, P_ref, refined: list, target, space, cfg: RegisterConfig, noise: float, *, threads, rng,
-           timings: dict) -> tuple:
+           timings: dict, memo: dict) -> tuple:
     """Fine ICP of the best refined start, the probe of its weak directions, then the verdict
     against the other starts: (T_ct_from_cloud, assessment, (converged, reason, iterations,
-    history))."""
+    history)). ``memo`` keeps the fine ICP and probe of a start and the polished alternatives
+    between calls: a second search that leaves the best start as it was only adds alternatives."""
     best = refined[0][1]
-    T, converged, reason, iterations, history, t_fine = refine_pose(P, target, best.T, cfg, threads=threads, rng=rng)
-    timings.update(t_fine)
-    t0 = time.perf_counter()
-    probe = _probe(P_ref, T, target, cfg, noise, space=space, cameras=C, threads=threads)
-    if probe.moves:  # the refinement sat in a neighbouring minimum: refine the better one
-        T, converged, reason, iterations, history2, _ = refine_pose(P, target, probe.T_ct_from_cloud, cfg, threads=threads, rng=rng)
-        history += history2
-    timings["probe"] = time.perf_counter() - t0
+    if memo.get("best") is best:
+        T, converged, reason, iterations, history, probe = memo["judged"]
+        history = list(history)
+    else:
+        T, converged, reason, iterations, history, t_fine = refine_pose(P, target, best.T, cfg, threads=threads, rng=rng)
+        timings.update(t_fine)
+        t0 = time.perf_counter()
+        probe = _probe(P_ref, T, target, cfg, noise, space=space, cameras=C, threads=threads)
+        if probe.moves:  # the refinement sat in a neighbouring minimum: refine the better one
+            T, converged, reason, iterations, history2, _ = refine_pose(P, target, probe.T_ct_from_cloud, cfg, threads=threads, rng=rng)
+            history += history2
+        timings["probe"] = time.perf_counter() - t0
+        memo["best"], memo["judged"] = best, (T, converged, reason, iterations, list(history), probe)
+    polish_memo = memo.setdefault("polished", {})
     t0 = time.perf_counter()
     # the alternatives get the same polish as the best before the margin is taken: a start that
     # was stopped short of its basin's floor is no alternative, one that settles > assess_distinct_mm
@@ -541,7 +549,9 @@ def _judge(P, C, P_ref, refined: list, target, space, cfg: RegisterConfig, noise
             continue
         if polished < cfg.assess_polish_alternatives:
             polished += 1
-            alternatives.append(run_icp(P_ref, target, out.T, fine_options(cfg, out.T, threads)).T)
+            if id(out) not in polish_memo:
+                polish_memo[id(out)] = (out, run_icp(P_ref, target, out.T, fine_options(cfg, out.T, threads)).T)
+            alternatives.append(polish_memo[id(out)][1])
         else:  # unpolished: its fit can only improve, so it only makes the margin more cautious
             alternatives.append(out.T)
     v = assess_pose(P_ref, T, target, cfg, space=space, cameras=C, alternatives=alternatives + probe.alternatives,
