@@ -240,9 +240,8 @@ def fit_terms(points: np.ndarray, T: np.ndarray, target, cfg, noise_cloud: float
     # continuous fit score in [0, 1]: a kernel of the residuals (1 at 0, 0 beyond the inlier
     # threshold) times the visible fraction, 0 with a camera outside the lumen or a cloud too
     # small for its residual allowance to tell shapes apart
-    kern = float(np.mean(np.maximum(0.0, 1.0 - (dist / thr) ** 2)))
     out["big_enough"] = size_ratio >= cfg.assess_min_size_ratio
-    out["fit_score"] = kern * out["visible_fraction"] * float(out["cameras_in_lumen"]) * float(out["big_enough"])
+    out["fit_score"] = fit_score_at(out, thr)
     if observability:
         out.update(_observability_terms(X[inl], target.face_normals[faces[inl]], np.asarray(r.points)[inl], noise_mm, cfg))
     c = X[inl].mean(axis=0) if inl.any() else X.mean(axis=0)
