@@ -162,7 +162,7 @@ def main() -> int:
     from pipeline.register.freespace import FreeSpace
     from pipeline.register.matching import Target
     from pipeline.register.search import Prior
-    from tests.fixtures.endoscope_views import ViewMaker, registration_errors_mm
+    from tests.fixtures.endoscope_views import PD01_AIR_SIDE, PHANTOM_AIR_SIDE, ViewMaker, registration_errors_mm
 
     cfg = RegisterConfig(threads=args.threads)
     results, all_rows = {}, []
@@ -177,7 +177,7 @@ def main() -> int:
         space = FreeSpace(V, F)
         space.lumen_table(target.tree, n=cfg.search_cube_cells, max_positions=cfg.search_positions)
         t_prep = time.perf_counter() - t0
-        maker = ViewMaker(V, F)
+        maker = ViewMaker(V, F, air_side=PHANTOM_AIR_SIDE if name == "phantom" else PD01_AIR_SIDE)
         mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F))
         tgt = mesh.sample_points_uniformly(200_000)
         tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.0, max_nn=30))

@@ -5,7 +5,8 @@
   with the pose's scale), plus an allowance for smooth deformation (tissue motion, MVS bias)
   the cloud cannot see. Inliers are the points within ``assess_inlier_sigmas`` of that; too
   few inliers, or an inlier RMS or median above what noise of the expected RMS gives, fail.
-* **Free space.** With camera centres: every camera must be enclosed by the CT walls, the
+* **Free space.** With camera centres: every camera must be in the air of the lumen (most
+  walls it sees face it with their air side, :meth:`FreeSpace.in_lumen`), the
   path between consecutive cameras free, and the inliers visible, i.e. for each a camera
   whose ray reaches it without crossing a wall first.
 * **A margin against the best distinct alternative** of the search (a pose more than
@@ -224,11 +225,10 @@ def fit_terms(points: np.ndarray, T: np.ndarray, target, cfg, noise_cloud: float
                inlier_fraction=float(inl.mean()), visible_fraction=1.0, cameras_in_lumen=True, scale=s)
     if space is not None and cameras is not None and len(cameras) and inl.any():
         cams = sv.apply(T, np.asarray(cameras, np.float64).reshape(-1, 3))
-        enc = space.enclosure(cams)
         path_free = True
         if len(cams) > 1:
             path_free = not space.blocked(cams[:-1], cams[1:], 0.0).any()
-        out["cameras_in_lumen"] = bool(enc.min() >= 0.5 and path_free)
+        out["cameras_in_lumen"] = bool(space.in_lumen(cams).all() and path_free)
         idx = np.flatnonzero(inl)
         if len(idx) > cfg.assess_visibility_points:
             idx = idx[np.linspace(0, len(idx) - 1, cfg.assess_visibility_points).astype(int)]

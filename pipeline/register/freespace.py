@@ -6,6 +6,14 @@ wall a camera's ray meets. So at the true pose every camera is inside the lumen,
 from a camera towards one of its points is free until the point. This module answers those
 questions for the CT mesh with Open3D's ray casting (Embree, float32: coordinates are taken
 relative to the mesh centre so float32 keeps ~1e-4 mm).
+
+Which side of a wall is air is decided once per connected component of the mesh, from its
+winding and two ray votes (a ray along the normal into the lumen meets another wall; a ray from
+far outside first meets a wall from its tissue side), so the caller's normal convention does
+not matter. A point is in the lumen when most walls it sees face it with their air side. That
+holds for open, incomplete surfaces (a nasal cavity with a missing patch), where counting walls
+in every direction does not: rays from a camera in the air escape through the gap, and a
+camera in the tissue between patches is walled in.
 """
 
 from __future__ import annotations
@@ -81,6 +89,75 @@ class FreeSpace:
                                   o3d.core.Tensor(np.asarray(faces).astype(np.uint32)))
         self._o3d = o3d
         self._table: LumenTable | None = None
+        self._table_key: tuple = ()
+        self._air_normals = self._orient(V - self.origin, np.asarray(faces, np.int64))
+        self.oriented = bool(np.any(self._air_normals))
+        """Whether the air side of at least one component could be decided (else the lumen test
+        falls back to counting the walls around a point)."""
+
+    def _orient(self, V0: np.ndarray, F: np.ndarray, rays: int = 200, min_vote: float = 0.2) -> np.ndarray:
+        """(F,3) unit face normals turned to point into the air, zero on components whose votes
+        (each in [-1, 1], summed) stay under ``min_vote``: their side is left undecided."""
+        import trimesh
+
+        tri = V0[F]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        if len(F) == 0:
+            return n
+        labels = trimesh.graph.connected_component_labels(trimesh.Trimesh(V0, F, process=False).face_adjacency,
+                                                          node_count=len(F))
+        rng = np.random.default_rng(0)
+        sign = np.zeros(int(labels.max()) + 1)
+        for c in range(len(sign)):
+            ids = np.flatnonzero(labels == c)
+            sel = ids if len(ids) <= rays else rng.choice(ids, rays, replace=False)
+            centre = tri[sel].mean(axis=1)
+            # along the normal: into the lumen a ray meets the opposite wall, into tissue it
+            # mostly escapes
+            t = self.cast(centre + n[sel] * 1e-4 * self.diagonal_mm + self.origin, n[sel])
+            vote = float(np.mean(np.where(np.isfinite(t), 1.0, -1.0)))
+            # from far outside (tissue) a ray enters the air: its first wall faces it with the
+            # tissue side, so an air normal points along the ray
+            u = rng.normal(size=(len(sel), 3))
+            u /= np.linalg.norm(u, axis=1, keepdims=True)
+            t, pid = self._first_hits(centre + u * self.diagonal_mm, -u)
+            own = np.isfinite(t)
+            own[own] = labels[pid[own]] == c
+            if own.any():
+                vote += float(np.mean(np.sign(np.einsum("ij,ij->i", n[pid[own]], -u[own]))))
+            if abs(vote) >= min_vote:
+                sign[c] = np.sign(vote)
+        return n * sign[labels][:, None]
+
+    def _first_hits(self, origins_local: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(distance, face id) of the first wall along each ray (origins relative to the mesh centre)."""
+        rays = np.hstack([origins_local, dirs]).astype(np.float32)
+        out = self._scene.cast_rays(self._o3d.core.Tensor(rays))
+        return out["t_hit"].numpy().astype(np.float64), out["primitive_ids"].numpy().astype(np.int64)
+
+    def air_votes(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(air, tissue): how many of the 14 probe rays from each point (N,3) first meet a wall
+        on its air side (the point is in the air there) or on its tissue side; rays that escape
+        or meet an undecided component count for neither."""
+        P = np.asarray(points, np.float64).reshape(-1, 3)
+        d = np.tile(_PROBE, (len(P), 1))
+        t, pid = self._first_hits(np.repeat(P - self.origin, len(_PROBE), 0), d)
+        hit = np.isfinite(t)
+        pid = np.where(hit, pid, 0)
+        facing = np.einsum("ij,ij->i", self._air_normals[pid], d)
+        air = (hit & (facing < 0)).reshape(len(P), -1).sum(axis=1)
+        tissue = (hit & (facing > 0)).reshape(len(P), -1).sum(axis=1)
+        return air, tissue
+
+    def in_lumen(self, points: np.ndarray, *, min_air_fraction: float = 0.5, min_air_rays: int = 2) -> np.ndarray:
+        """(N,) True where a point is in the air of the lumen: at least ``min_air_rays`` of its
+        probe rays and ``min_air_fraction`` of those that meet a decided wall see an air side.
+        On a mesh with no decided side: enclosed by walls in half the directions."""
+        if not self.oriented:
+            return self.enclosure(points) >= 0.5
+        air, tissue = self.air_votes(points)
+        return (air >= min_air_rays) & (air >= min_air_fraction * (air + tissue))
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         """Distance (mm) to the first wall along each unit ray from ``origins`` (inf = none)."""
@@ -110,10 +187,12 @@ class FreeSpace:
 
     def lumen_table(self, tree, *, n: int = 12, max_positions: int = 1500, min_wall_mm: float = 0.5,
                     min_enclosure: float = 0.6) -> LumenTable:
-        """Interior grid positions (enclosed by walls, >= ``min_wall_mm`` from them), at most
-        ``max_positions`` (the grid spacing grows until they fit), with their cube-map depths.
-        Cached: built once per mesh."""
-        if self._table is not None and self._table.n == n:
+        """Interior grid positions (in the lumen, :meth:`in_lumen` with ``min_enclosure`` of the
+        decided walls facing them with their air side; >= ``min_wall_mm`` from every wall), at
+        most ``max_positions`` (the grid spacing grows until they fit), with their cube-map
+        depths. Cached per (n, max_positions, min_wall_mm, min_enclosure): built once per mesh."""
+        settings = (n, max_positions, min_wall_mm, min_enclosure)
+        if self._table is not None and self._table_key == settings:
             return self._table
         ext = self.hi - self.lo
         vol = float(np.prod(np.maximum(ext, 1e-9)))
@@ -123,8 +202,11 @@ class FreeSpace:
         d = np.asarray(tree.closest_points(G).distances)
         keep = d >= max(min_wall_mm, 0.25 * g)
         G, d = G[keep], d[keep]
-        enc = self.enclosure(G) if len(G) else np.zeros(0)
-        G, d = G[enc >= min_enclosure], d[enc >= min_enclosure]
+        if self.oriented:
+            inside = self.in_lumen(G, min_air_fraction=min_enclosure) if len(G) else np.zeros(0, bool)
+        else:
+            inside = (self.enclosure(G) >= min_enclosure) if len(G) else np.zeros(0, bool)
+        G, d = G[inside], d[inside]
         spacing = g
         # coarsen to at most max_positions: keep one per cell of a growing grid (the one
         # farthest from the walls: cameras travel near the middle of the lumen more often)
@@ -140,4 +222,5 @@ class FreeSpace:
         depth = self.cast(np.repeat(G, len(dirs), 0), np.tile(dirs, (len(G), 1))).reshape(len(G), len(dirs))
         depth = np.where(np.isfinite(depth), depth, 1e4).astype(np.float32)
         self._table = LumenTable(G, d, depth, n, float(spacing))
+        self._table_key = settings
         return self._table

@@ -313,9 +313,9 @@ def _climb(table, space: FreeSpace, rays: _Rays, sup: np.ndarray, Xh: np.ndarray
 def _verify(P: np.ndarray, C: np.ndarray, Ts: np.ndarray, target, space: FreeSpace, log_s, cfg,
             rng: np.random.Generator, threads: int | None):
     """Local refinement of the whole transforms together (a short trimmed ICP corrects the
-    grid's position and rotation steps), then the camera path's free space: each camera
-    enclosed by the walls, the path between them free. Returns (poses, scores (-inf where the
-    free space or the scale fails), cloud RMS, cloud size in mm per pose)."""
+    grid's position and rotation steps), then the camera path's free space: each camera in the
+    air of the lumen (:meth:`FreeSpace.in_lumen`), the path between them free. Returns (poses,
+    scores (-inf where the free space or the scale fails), cloud RMS, cloud size in mm per pose)."""
     sub3 = rng.choice(len(P), size=min(len(P), cfg.search_verify_points), replace=False)
     s_h = np.cbrt(np.linalg.det(Ts[:, :3, :3]))
     Ts, rms_cloud = ini.batched_coarse_icp(P[sub3], target, Ts, s_h, iterations=cfg.search_icp_iterations,
@@ -327,7 +327,7 @@ def _verify(P: np.ndarray, C: np.ndarray, Ts: np.ndarray, target, space: FreeSpa
     free = np.ones(len(Ts), bool)
     if len(C) > 1:
         free &= ~space.blocked(cams[:, :-1].reshape(-1, 3), cams[:, 1:].reshape(-1, 3), 0.0).reshape(len(Ts), -1).any(axis=1)
-    inside = space.enclosure(cams.reshape(-1, 3)).reshape(len(Ts), -1).min(axis=1) >= 0.5
+    inside = space.in_lumen(cams.reshape(-1, 3)).reshape(len(Ts), -1).all(axis=1)
     ok_s = (s_h >= np.exp(log_s[0])) & (s_h <= np.exp(log_s[1]))
     score3 = np.where(free & inside & ok_s, -rms_cloud / size_cloud, -np.inf)
     return Ts, score3, rms_cloud, s_h * size_cloud

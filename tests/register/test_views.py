@@ -18,13 +18,13 @@ from pipeline.register.freespace import FreeSpace, cube_directions, cube_index
 from pipeline.register.matching import Target
 from pipeline.register.search import camera_search
 from pipeline.register.stage import load_camera_centres, parse_tolerance
-from tests.fixtures.endoscope_views import ViewMaker, registration_errors_mm
+from tests.fixtures.endoscope_views import PD01_AIR_SIDE, ViewMaker, registration_errors_mm
 
 
 def _fast_cfg() -> RegisterConfig:
-    """A lighter search than the default (test time), same algorithm."""
-    return RegisterConfig(threads=2, search_positions=800, search_directions=80, search_rolls=12,
-                          search_keep=3000, search_climb=800)
+    """A lighter search than the default (test time), same algorithm and lumen table (a table
+    of other settings is built anew: a coarser one changes which starts exist)."""
+    return RegisterConfig(threads=2, search_directions=80, search_rolls=12, search_keep=3000, search_climb=800)
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +47,7 @@ def real_airway():
 
     shared_path("upper-airway-pd01")
     V, F = load_upper_airway_mm(shared_path())
-    return V, F, Target.from_mesh(V, F), FreeSpace(V, F), ViewMaker(V, F)
+    return V, F, Target.from_mesh(V, F), FreeSpace(V, F), ViewMaker(V, F, air_side=PD01_AIR_SIDE)
 
 
 def _observable_view(maker, seed, min_eig: float = 0.01):
@@ -79,6 +79,48 @@ def test_generator_makes_view_like_clouds(airway):
     dist = np.asarray(target.tree.closest_points(sv.apply(v.T_ct_from_cloud, v.points[v.inlier])).distances)
     assert 0.1 < np.sqrt(np.mean(dist ** 2)) < 0.4
     assert 0.05 < cloud_noise(v.points) / s < 0.2
+
+
+def _capped_tube(flip: bool, hole: bool):
+    """A closed cylinder (air inside, radius 6 mm, 60 mm long), optionally with a patch of its
+    wall cut out (an open, incomplete CT surface) and its winding reversed."""
+    import trimesh
+
+    m = trimesh.creation.cylinder(radius=6.0, height=60.0, sections=96)
+    m = m.subdivide().subdivide()
+    V, F = np.asarray(m.vertices), np.asarray(m.faces)
+    if hole:  # a 40 x 120 deg window of the wall
+        c = V[F].mean(axis=1)
+        ang = np.degrees(np.arctan2(c[:, 1], c[:, 0]))
+        F = F[~((np.abs(c[:, 2]) < 20) & (np.abs(ang) < 60) & (np.hypot(c[:, 0], c[:, 1]) > 5.9))]
+    return V, (F[:, ::-1] if flip else F)
+
+
+def test_lumen_test_matches_a_winding_number_oracle_and_ignores_the_normal_convention():
+    import trimesh
+
+    rng = np.random.default_rng(0)
+    P = rng.uniform([-9, -9, -35], [9, 9, 35], size=(3000, 3))
+    V, F = _capped_tube(False, False)
+    truth = trimesh.Trimesh(V, F).contains(P)  # brute force: winding number of the closed tube
+    near_wall = np.abs(np.hypot(P[:, 0], P[:, 1]) - 6.0) < 0.3
+    for flip in (False, True):
+        got = FreeSpace(*_capped_tube(flip, False)).in_lumen(P)
+        assert np.mean(got[~near_wall] == truth[~near_wall]) > 0.995
+
+
+def test_lumen_test_holds_on_an_open_surface_with_a_missing_patch():
+    # beside a missing window of the wall, rays from a camera in the air escape through the gap
+    # (counting walls in every direction puts it at the edge: 7 of 14 at [3, 0, 0]); the walls
+    # it does see face it with their air side, those seen from the tissue around the tube with
+    # their tissue side
+    inside = np.array([[3.0, 0.0, 0.0], [5.5, 0.0, 0.0], [2.0, 1.0, 10.0], [0.0, 0.0, 0.0]])
+    outside = np.array([[-8.0, 0.0, 0.0], [0.0, 8.0, 10.0], [0.0, 0.0, 33.0], [-7.0, -3.0, -25.0]])
+    for flip in (False, True):
+        space = FreeSpace(*_capped_tube(flip, True))
+        assert space.oriented
+        assert space.in_lumen(inside).all()
+        assert not space.in_lumen(outside).any()
 
 
 def test_search_finds_the_planted_pose(real_airway):
