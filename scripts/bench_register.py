@@ -5,7 +5,8 @@ Views come from ``tests/fixtures/endoscope_views.py``: the surface seen from a c
 inside the lumen (4 stops 3 mm apart, 100 deg cone, depth <= 40 mm), 0.1 mm noise, a smooth
 0.3 mm deformation along the normals, 15 % outliers, a random similarity (scale 0.1-10, any
 rotation). Targets: ``airway`` (real PD01 pharynx + larynx + trachea), ``nasal`` (PD01 vest +
-olf + resp2, open and incomplete), ``phantom`` (the procedural airway of pipeline.phantom).
+olf + resp2, open and incomplete), ``phantom`` (the procedural airway of pipeline.phantom),
+``nasal_phantom`` (the closed procedural nasal cavity of pipeline.phantom.nasal, seed 0).
 
 Methods on the same views:
 * ``auto``: ``register_points`` with the camera centres (automatic);
@@ -51,6 +52,12 @@ def _mesh(name: str):
         return load_upper_airway_mm(data)
     if name == "nasal":
         return load_upper_airway_mm(data, ("vest", "olf", "resp2"))
+    if name == "nasal_phantom":
+        from pipeline.phantom.config import NasalConfig
+        from pipeline.phantom.nasal import make_nasal_cavity
+
+        a = make_nasal_cavity(NasalConfig(), 0)
+        return a.vertices_mm, a.faces
     from pipeline.phantom.anatomy import make_airway
     from pipeline.phantom.config import AirwayConfig
 
@@ -142,7 +149,7 @@ def _bins(rows, method):
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--views", type=int, default=10, help="views per target")
-    p.add_argument("--targets", nargs="+", default=["airway", "nasal"], choices=["airway", "nasal", "phantom"])
+    p.add_argument("--targets", nargs="+", default=["airway", "nasal"], choices=["airway", "nasal", "phantom", "nasal_phantom"])
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-prior", action="store_true")
@@ -177,7 +184,7 @@ def main() -> int:
         space = FreeSpace(V, F)
         space.lumen_table(target.tree, n=cfg.search_cube_cells, max_positions=cfg.search_positions)
         t_prep = time.perf_counter() - t0
-        maker = ViewMaker(V, F, air_side=PHANTOM_AIR_SIDE if name == "phantom" else PD01_AIR_SIDE)
+        maker = ViewMaker(V, F, air_side=PD01_AIR_SIDE if name in ("airway", "nasal") else PHANTOM_AIR_SIDE)
         mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F))
         tgt = mesh.sample_points_uniformly(200_000)
         tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.0, max_nn=30))
