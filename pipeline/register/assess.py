@@ -291,6 +291,21 @@ def _observability_terms(X_mm: np.ndarray, normals: np.ndarray, closest_mm: np.n
                 predicted_error_mm=predicted_error_mm(X_mm, normals, deformation, cfg.assess_deformation_correlation_mm))
 
 
+def coarse_first(n: int) -> np.ndarray:
+    """The steps 1 .. n-1 of a walk, every 2^k-th first, then the ones between (a permutation): a
+    barrier between two minima lies anywhere along the walk, and the answer (whether any step
+    dips) does not depend on the order, only how soon a dip is found."""
+    out, seen = [], np.zeros(max(n, 1), bool)
+    stride = 1 << max(0, (n - 1).bit_length() - 1) if n > 1 else 1
+    while stride >= 1:
+        for k in range(stride, n, stride):
+            if not seen[k]:
+                seen[k] = True
+                out.append(k)
+        stride //= 2
+    return np.asarray(out, np.int64)
+
+
 def on_the_flank(points: np.ndarray, T: np.ndarray, T_alt: np.ndarray, target, cfg, noise_cloud: float, *,
                  threads: int | None = None) -> bool:
     """Whether ``T_alt`` lies on the slope of ``T``'s own minimum rather than in a minimum of its
@@ -319,7 +334,7 @@ def on_the_flank(points: np.ndarray, T: np.ndarray, T_alt: np.ndarray, target, c
     dist = float(np.sqrt(np.mean(np.sum((sv.apply(T_alt, ref) - sv.apply(T, ref)) ** 2, axis=1))))
     n = int(np.ceil(dist / cfg.assess_barrier_step_mm))
     floor = min(kernel(T), kernel(T_alt)) * (1.0 - cfg.assess_barrier_fraction)
-    for a in np.arange(1, n) / n:
+    for a in coarse_first(n) / n:
         A = s ** a * sv.rodrigues(w * a)
         Da = np.eye(4)
         Da[:3, :3] = A

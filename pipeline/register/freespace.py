@@ -107,27 +107,35 @@ class FreeSpace:
             return n
         labels = trimesh.graph.connected_component_labels(trimesh.Trimesh(V0, F, process=False).face_adjacency,
                                                           node_count=len(F))
+        n_comp = int(labels.max()) + 1
         rng = np.random.default_rng(0)
-        sign = np.zeros(int(labels.max()) + 1)
-        for c in range(len(sign)):
-            ids = np.flatnonzero(labels == c)
-            sel = ids if len(ids) <= rays else rng.choice(ids, rays, replace=False)
-            centre = tri[sel].mean(axis=1)
-            # along the normal: into the lumen a ray meets the opposite wall, into tissue it
-            # mostly escapes
-            t = self.cast(centre + n[sel] * 1e-4 * self.diagonal_mm + self.origin, n[sel])
-            vote = float(np.mean(np.where(np.isfinite(t), 1.0, -1.0)))
-            # from far outside (tissue) a ray enters the air: its first wall faces it with the
-            # tissue side, so an air normal points along the ray
-            u = rng.normal(size=(len(sel), 3))
-            u /= np.linalg.norm(u, axis=1, keepdims=True)
-            t, pid = self._first_hits(centre + u * self.diagonal_mm, -u)
-            own = np.isfinite(t)
-            own[own] = labels[pid[own]] == c
-            if own.any():
-                vote += float(np.mean(np.sign(np.einsum("ij,ij->i", n[pid[own]], -u[own]))))
-            if abs(vote) >= min_vote:
-                sign[c] = np.sign(vote)
+        order = np.argsort(labels, kind="stable")
+        bounds = np.searchsorted(labels[order], np.arange(n_comp + 1))
+        picks, dirs = [], []
+        for a, b in zip(bounds[:-1], bounds[1:]):  # per component: its faces, then its outside rays
+            ids = order[a:b]
+            picks.append(ids if len(ids) <= rays else rng.choice(ids, rays, replace=False))
+            dirs.append(rng.normal(size=(len(picks[-1]), 3)))
+        sel = np.concatenate(picks)
+        owner = labels[sel]
+        centre = tri[sel].mean(axis=1)
+        # along the normal: into the lumen a ray meets the opposite wall, into tissue it mostly
+        # escapes
+        t = self.cast(centre + n[sel] * 1e-4 * self.diagonal_mm + self.origin, n[sel])
+        count = np.maximum(np.bincount(owner, minlength=n_comp), 1)
+        vote = np.bincount(owner, np.where(np.isfinite(t), 1.0, -1.0), n_comp) / count
+        # from far outside (tissue) a ray enters the air: its first wall faces it with the tissue
+        # side, so an air normal points along the ray
+        u = np.concatenate(dirs)
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        t, pid = self._first_hits(centre + u * self.diagonal_mm, -u)
+        hit = np.isfinite(t)
+        pid = np.where(hit, pid, 0)
+        own = hit & (labels[pid] == owner)
+        along = np.sign(np.einsum("ij,ij->i", n[pid], -u))
+        n_own = np.bincount(owner[own], minlength=n_comp)
+        vote += np.bincount(owner[own], along[own], n_comp) / np.maximum(n_own, 1)
+        sign = np.where(np.abs(vote) >= min_vote, np.sign(vote), 0.0)
         return n * sign[labels][:, None]
 
     def _first_hits(self, origins_local: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -279,6 +279,15 @@ def test_fit_scores_of_different_scales_compare_on_one_band():
     assert not a.success and "a cloud this small fits any wall" in a.failure_reason
 
 
+def test_barrier_walk_visits_every_step_once_coarse_first():
+    from pipeline.register.assess import coarse_first
+
+    for n in range(0, 130):
+        steps = coarse_first(n)
+        assert sorted(steps.tolist()) == list(range(1, n))
+    assert coarse_first(9)[:3].tolist() == [8, 4, 2]
+
+
 def test_second_search_recovers_a_pose_the_first_missed(airway):
     """A first search too coarse to find the pose (4 directions x 2 rolls) fails on the fit;
     the second, finer one (on by default) finds it and the verdict passes."""
