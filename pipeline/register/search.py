@@ -246,13 +246,28 @@ def _search_space(table, rays: _Rays, cfg, prior: Prior | None, rng: np.random.G
     return R, pos, (np.log(prior.scale / prior.tolerance_scale), np.log(prior.scale * prior.tolerance_scale))
 
 
-def _score_table(table, rays: _Rays, sup: np.ndarray, R: np.ndarray, pos: np.ndarray, log_s, cfg) -> np.ndarray:
+def table_scores_numpy(log_depth: np.ndarray, jj: np.ndarray, cells: np.ndarray, log_length: np.ndarray,
+                       weight: np.ndarray, tol: float, log_s) -> np.ndarray:
+    """(J, R) scores of positions ``jj`` under the rotations whose rays fall in cube-map
+    ``cells`` (R, M): the number of rays whose log scale is within ``tol`` of their median,
+    less the mean clipped deviation over ``tol``; -inf where the median scale is outside
+    ``log_s``. The oracle of the C++ kernel the search runs (``_core.ray_table_scores``)."""
+    lr = log_depth[jj][:, cells] - log_length  # (J, R, M) log scale of each ray
+    med, cnt, dev = _robust_scale(lr, weight, tol)
+    return np.where((med >= log_s[0]) & (med <= log_s[1]), cnt - dev / tol, -np.inf)
+
+
+def _score_table(table, rays: _Rays, sup: np.ndarray, R: np.ndarray, pos: np.ndarray, log_s, cfg, *,
+                 kernel: bool = True) -> np.ndarray:
     """(K,2) (position index, rotation index) of the ``cfg.search_keep`` best hypotheses by the
     table's depths along ``cfg.search_rays`` rays (robust agreement of their log scales), in
-    chunks of positions so that memory stays bounded."""
-    log_depth = np.log(table.depth_mm)
+    chunks of positions so that memory stays bounded. ``kernel=False`` scores with
+    :func:`table_scores_numpy` (the oracle; the same keys, 5-10x slower)."""
+    from pipeline.spatial import _core
+
+    log_depth = np.ascontiguousarray(np.log(table.depth_mm), np.float32)
     sub1 = sup[_spread_subset(rays.d[sup], cfg.search_rays)]
-    idx1 = cube_index(np.einsum("rij,mj->rmi", R, rays.d[sub1]), table.n)
+    idx1 = np.ascontiguousarray(cube_index(np.einsum("rij,mj->rmi", R, rays.d[sub1]), table.n), np.int64)
     logL1 = np.log(rays.L[sub1])
     w1 = rays.L[sub1] / np.median(rays.L[sub1])
     keep_n = cfg.search_keep
@@ -260,11 +275,12 @@ def _score_table(table, rays: _Rays, sup: np.ndarray, R: np.ndarray, pos: np.nda
     best_key = np.zeros((0, 2), np.int64)
     chunk = max(1, int(3_000_000 // max(idx1.size, 1)))
     for a in range(0, len(pos), chunk):
-        jj = pos[a:a + chunk]
-        lr = log_depth[jj][:, idx1] - logL1  # (J, R, M) log scale of each ray
-        med, cnt, dev = _robust_scale(lr, w1, cfg.search_log_tolerance)
-        score = cnt - dev / cfg.search_log_tolerance
-        score = np.where((med >= log_s[0]) & (med <= log_s[1]), score, -np.inf).ravel()
+        jj = np.ascontiguousarray(pos[a:a + chunk], np.int64)
+        if kernel:
+            score = _core.ray_table_scores(log_depth, jj, idx1, logL1, w1, float(cfg.search_log_tolerance),
+                                           float(log_s[0]), float(log_s[1]), int(cfg.threads)).ravel()
+        else:
+            score = table_scores_numpy(log_depth, jj, idx1, logL1, w1, cfg.search_log_tolerance, log_s).ravel()
         if len(score) > keep_n:
             top = np.argpartition(-score, keep_n - 1)[:keep_n]
         else:

@@ -16,6 +16,7 @@
 #include <string>
 
 #include "index.hpp"
+#include "raytable.hpp"
 
 namespace nb = nanobind;
 using namespace nb::literals;
@@ -135,6 +136,37 @@ nb::tuple query(const spatial::Index& index, Points points, std::optional<Ids> h
   return nb::make_tuple(a_pts, a_dist, a_ids, a_bary);
 }
 
+using LogDepth = nb::ndarray<const float, nb::ndim<2>, nb::c_contig, nb::device::cpu>;
+using Cells = nb::ndarray<const int64_t, nb::ndim<2>, nb::c_contig, nb::device::cpu>;
+using Vec = nb::ndarray<const double, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
+
+nb::ndarray<nb::numpy, double> ray_table_scores(LogDepth log_depth, Ids positions, Cells cells, Vec log_length,
+                                                Vec weight, double tol, double log_lo, double log_hi, int threads) {
+  const int64_t n_all = static_cast<int64_t>(log_depth.shape(0));
+  const int64_t C = static_cast<int64_t>(log_depth.shape(1));
+  const int64_t J = static_cast<int64_t>(positions.shape(0));
+  const int64_t R = static_cast<int64_t>(cells.shape(0));
+  const int64_t M = static_cast<int64_t>(cells.shape(1));
+  if (M == 0) throw std::invalid_argument("no rays to score");
+  if (static_cast<int64_t>(log_length.shape(0)) != M || static_cast<int64_t>(weight.shape(0)) != M)
+    throw std::invalid_argument("log_length and weight must have one entry per ray (cells.shape[1])");
+  if (!(tol > 0.0)) throw std::invalid_argument("tol must be > 0");
+  const int64_t* pos = positions.data();
+  for (int64_t j = 0; j < J; ++j)
+    if (pos[j] < 0 || pos[j] >= n_all) throw std::invalid_argument("positions out of range of log_depth's rows");
+  const int64_t* cl = cells.data();
+  for (int64_t i = 0; i < R * M; ++i)
+    if (cl[i] < 0 || cl[i] >= C) throw std::invalid_argument("cells out of range of log_depth's columns");
+  double* out = alloc<double>(static_cast<size_t>(J * R));
+  auto a_out = owned(out, {static_cast<size_t>(J), static_cast<size_t>(R)});
+  {
+    nb::gil_scoped_release release;
+    spatial::RayTableInput in{log_depth.data(), C, pos, J, cl, R, M, log_length.data(), weight.data(), tol, log_lo, log_hi};
+    spatial::ray_table_scores(in, out, threads);
+  }
+  return a_out;
+}
+
 }  // namespace
 
 NB_MODULE(_core, m) {
@@ -166,5 +198,11 @@ NB_MODULE(_core, m) {
   m.def("pool_workers", &spatial::pool_workers,
         "Worker threads the persistent pool holds now (0 before the first threaded call; it "
         "grows to what concurrent calls ask for, at most 256, and never shrinks).");
+  m.def("ray_table_scores", &ray_table_scores, "log_depth"_a, "positions"_a, "cells"_a, "log_length"_a,
+        "weight"_a, "tol"_a, "log_lo"_a, "log_hi"_a, "threads"_a = 0,
+        "Scores (J, R) of the registration search's (position, rotation) hypotheses: log_depth "
+        "(J_all, C) float32, positions (J,) int64 rows, cells (R, M) int64 cube-map cells, "
+        "log_length and weight (M,) float64. Bit-identical to the numpy expression of "
+        "pipeline.register.search._score_table.");
   m.def("build_info", []() { return std::string("endorecon spatial core, C++17"); });
 }

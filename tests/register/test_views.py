@@ -279,6 +279,42 @@ def test_fit_scores_of_different_scales_compare_on_one_band():
     assert not a.success and "a cloud this small fits any wall" in a.failure_reason
 
 
+def test_table_score_kernel_matches_its_numpy_oracle_bit_for_bit():
+    from pipeline.spatial import _core
+    from pipeline.register.search import table_scores_numpy
+
+    rng = np.random.default_rng(0)
+    for M in (1, 2, 7, 8, 12, 13, 48):
+        log_depth = np.log(rng.uniform(0.5, 30, size=(300, 864))).astype(np.float32)
+        jj = rng.choice(300, 120)
+        cells = rng.integers(0, 864, size=(500, M))
+        log_len = np.log(rng.uniform(0.5, 30, M))
+        w = np.exp(log_len) / np.median(np.exp(log_len))
+        for tol in (0.1, 0.5):
+            ref = table_scores_numpy(log_depth, jj, cells, log_len, w, tol, (-1.0, 1.0))
+            got = _core.ray_table_scores(log_depth, jj, cells, log_len, w, tol, -1.0, 1.0, 2)
+            assert np.array_equal(ref, got), (M, tol)
+    with pytest.raises(ValueError):
+        _core.ray_table_scores(log_depth, np.array([300]), cells, log_len, w, 0.1, -1.0, 1.0, 1)
+
+
+def test_search_keeps_the_same_hypotheses_with_the_kernel(airway):
+    from pipeline.register import search as se
+
+    V, F, target, space, maker = airway
+    v = maker.make(np.random.default_rng(5))
+    cfg = RegisterConfig(threads=2)
+    table = space.lumen_table(target.tree, n=cfg.search_cube_cells, max_positions=cfg.search_positions)
+    rays = se._Rays.from_cloud(v.points, v.cameras_cloud)
+    sup = np.flatnonzero(se.supported(rays.P))
+    prior = se.Prior(v.T_ct_from_cloud)
+    for pr in (None, prior):
+        R, pos, log_s = se._search_space(table, rays, cfg, pr, np.random.default_rng(0))
+        a = se._score_table(table, rays, sup, R, pos, log_s, cfg, kernel=True)
+        b = se._score_table(table, rays, sup, R, pos, log_s, cfg, kernel=False)
+        assert len(a) > 0 and np.array_equal(a, b)
+
+
 def test_barrier_walk_visits_every_step_once_coarse_first():
     from pipeline.register.assess import coarse_first
 
