@@ -262,7 +262,7 @@ def _score_table(table, rays: _Rays, sup: np.ndarray, R: np.ndarray, pos: np.nda
     """(K,2) (position index, rotation index) of the ``cfg.search_keep`` best hypotheses by the
     table's depths along ``cfg.search_rays`` rays (robust agreement of their log scales), in
     chunks of positions so that memory stays bounded. ``kernel=False`` scores with
-    :func:`table_scores_numpy` (the oracle; the same keys, 5-10x slower)."""
+    :func:`table_scores_numpy` (the oracle: the same keys, about 4x slower)."""
     from pipeline.spatial import _core
 
     log_depth = np.ascontiguousarray(np.log(table.depth_mm), np.float32)
