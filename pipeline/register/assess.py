@@ -334,6 +334,8 @@ def on_the_flank(points: np.ndarray, T: np.ndarray, T_alt: np.ndarray, target, c
     dist = float(np.sqrt(np.mean(np.sum((sv.apply(T_alt, ref) - sv.apply(T, ref)) ** 2, axis=1))))
     n = int(np.ceil(dist / cfg.assess_barrier_step_mm))
     floor = min(kernel(T), kernel(T_alt)) * (1.0 - cfg.assess_barrier_fraction)
+    if floor <= 0.0:  # the kernel is never negative: no step can dip below (a cloud too small scores 0 everywhere)
+        return True
     for a in coarse_first(n) / n:
         A = s ** a * sv.rodrigues(w * a)
         Da = np.eye(4)
