@@ -17,20 +17,25 @@ from pipeline.mesh_utils import merge_coincident_vertices
 log = get_logger(__name__)
 
 
-def lumen_votes(vertices: np.ndarray, faces: np.ndarray, face_ids: np.ndarray) -> np.ndarray:
-    """For the given faces: +1 when a ray along the face normal hits the mesh again, else -1."""
-    from pipeline._o3d import o3d
+def lumen_votes(vertices: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, cast=None) -> np.ndarray:
+    """For the given faces: +1 when a ray along the face normal hits the mesh again, else -1.
+    ``cast(origins, dirs) -> distances`` (inf = none) casts against a scene the caller already
+    has; by default one is built for the mesh."""
+    if cast is None:
+        from pipeline._o3d import o3d
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+
+        def cast(o, d):
+            return scene.cast_rays(o3d.core.Tensor(np.hstack([o, d]).astype(np.float32)))["t_hit"].numpy()
+
     tri = vertices[faces[face_ids]]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
     extent = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
     origin = tri.mean(axis=1) + n * 1e-4 * extent
-    rays = np.hstack([origin, n]).astype(np.float32)
-    hit = np.isfinite(scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy())
-    return np.where(hit, 1, -1)
+    return np.where(np.isfinite(cast(origin, n)), 1, -1)
 
 
 def _merge_and_drop_degenerate(V: np.ndarray, F: np.ndarray, extent: float, name: str) -> tuple[np.ndarray, np.ndarray]:

@@ -100,6 +100,8 @@ class FreeSpace:
         (each in [-1, 1], summed) stay under ``min_vote``: their side is left undecided."""
         import trimesh
 
+        from pipeline.ct.clean import lumen_votes
+
         tri = V0[F]
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
@@ -120,10 +122,10 @@ class FreeSpace:
         owner = labels[sel]
         centre = tri[sel].mean(axis=1)
         # along the normal: into the lumen a ray meets the opposite wall, into tissue it mostly
-        # escapes
-        t = self.cast(centre + n[sel] * 1e-4 * self.diagonal_mm + self.origin, n[sel])
+        # escapes (the CT stage's orientation vote)
+        along_normal = lumen_votes(V0, F, sel, cast=lambda o, d: self.cast(o + self.origin, d))
         count = np.maximum(np.bincount(owner, minlength=n_comp), 1)
-        vote = np.bincount(owner, np.where(np.isfinite(t), 1.0, -1.0), n_comp) / count
+        vote = np.bincount(owner, along_normal.astype(np.float64), n_comp) / count
         # from far outside (tissue) a ray enters the air: its first wall faces it with the tissue
         # side, so an air normal points along the ray
         u = np.concatenate(dirs)
@@ -161,9 +163,9 @@ class FreeSpace:
     def in_lumen(self, points: np.ndarray, *, min_air_fraction: float = 0.5, min_air_rays: int = 2) -> np.ndarray:
         """(N,) True where a point is in the air of the lumen: at least ``min_air_rays`` of its
         probe rays and ``min_air_fraction`` of those that meet a decided wall see an air side.
-        On a mesh with no decided side: enclosed by walls in half the directions."""
+        On a mesh with no decided side: enclosed by walls in ``min_air_fraction`` of the directions."""
         if not self.oriented:
-            return self.enclosure(points) >= 0.5
+            return self.enclosure(points) >= min_air_fraction
         air, tissue = self.air_votes(points)
         return (air >= min_air_rays) & (air >= min_air_fraction * (air + tissue))
 
@@ -210,10 +212,7 @@ class FreeSpace:
         d = np.asarray(tree.closest_points(G).distances)
         keep = d >= max(min_wall_mm, 0.25 * g)
         G, d = G[keep], d[keep]
-        if self.oriented:
-            inside = self.in_lumen(G, min_air_fraction=min_enclosure) if len(G) else np.zeros(0, bool)
-        else:
-            inside = (self.enclosure(G) >= min_enclosure) if len(G) else np.zeros(0, bool)
+        inside = self.in_lumen(G, min_air_fraction=min_enclosure) if len(G) else np.zeros(0, bool)
         G, d = G[inside], d[inside]
         spacing = g
         # coarsen to at most max_positions: keep one per cell of a growing grid (the one
