@@ -155,7 +155,39 @@ def _read_view_images(path: Path, mask_path: Path | None, colmap_size: tuple[int
     return gray, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), m
 
 
-def select_sources(model: SparseModel, num_sources: int, min_angle_deg: float, num_wide: int = 0) -> list[list[int]]:
+#: views whose shared points and triangulation angles are compared per view: the views sharing
+#: the most points (every other view of a model of up to this many + 1). On a long video the
+#: pairwise comparison of every view with every other grew as the square of the views (600
+#: keyframes: over half an hour before the first depth map); this keeps it linear.
+MAX_SOURCE_CANDIDATES = 64
+
+
+def _shared_point_counts(views) -> np.ndarray:
+    """(V, V) number of sparse points each pair of views shares (one sparse product)."""
+    from scipy.sparse import csr_matrix
+
+    rows = np.concatenate([np.full(len(v.point_ids), i) for i, v in enumerate(views)]) if views else np.zeros(0, int)
+    ids = np.concatenate([np.asarray(v.point_ids, np.int64) for v in views]) if views else np.zeros(0, np.int64)
+    _, col = np.unique(ids, return_inverse=True)
+    A = csr_matrix((np.ones(len(ids), np.int32), (rows, col)), shape=(len(views), int(col.max()) + 1 if len(col) else 0))
+    A.sum_duplicates()
+    A.data[:] = 1  # a point listed twice in one view counts once, as in a set
+    return np.asarray((A @ A.T).todense())
+
+
+def _candidate_sources(shared_row: np.ndarray, r: int, max_candidates: int | None) -> list[int]:
+    """Views sharing >= 3 points with view ``r``, at most ``max_candidates`` of those sharing the
+    most (ties: the lower view index), in view order."""
+    ok = np.flatnonzero(shared_row >= 3)
+    ok = ok[ok != r]
+    if max_candidates is not None and len(ok) > max_candidates:
+        keep = np.lexsort((ok, -shared_row[ok]))[:max_candidates]
+        ok = np.sort(ok[keep])
+    return ok.tolist()
+
+
+def select_sources(model: SparseModel, num_sources: int, min_angle_deg: float, num_wide: int = 0, *,
+                   max_candidates: int | None = MAX_SOURCE_CANDIDATES) -> list[list[int]]:
     """Source views per view: most shared sparse points, weighted towards a useful baseline.
 
     Score of a pair = shared points x min(1, (median triangulation angle / 5 deg)^2); pairs with a
@@ -163,21 +195,23 @@ def select_sources(model: SparseModel, num_sources: int, min_angle_deg: float, n
     instead the views of widest median angle among those sharing at least a quarter of the best
     pair's points: far surface (down a tube) needs the long baselines, near surface the short
     ones, and the per-pixel best-k aggregation takes whichever sees a pixel best. Views sharing no
-    points fall back to the nearest camera centres.
+    points fall back to the nearest camera centres. Each view is compared with the
+    ``max_candidates`` views that share the most points with it (None: with every view, the
+    quadratic oracle; the same sources on a model of up to ``max_candidates`` + 1 views).
     """
     views = model.views
-    sets = [set(v.point_ids.tolist()) for v in views]
+    ids = [np.unique(np.asarray(v.point_ids, np.int64)) for v in views]
+    known = np.array(sorted(model.point_index), np.int64)
+    known_rows = np.array([model.point_index[int(i)] for i in known], np.int64)
     centers = np.array([v.center for v in views])
+    shared_counts = _shared_point_counts(views)
     out = []
     for r in range(len(views)):
         cands = []
-        for s in range(len(views)):
-            if s == r:
-                continue
-            shared = sets[r] & sets[s]
-            if len(shared) < 3:
-                continue
-            P = model.points[[model.point_index[p] for p in shared if p in model.point_index]]
+        for s in _candidate_sources(shared_counts[r], r, max_candidates):
+            shared = np.intersect1d(ids[r], ids[s], assume_unique=True)
+            at = np.minimum(np.searchsorted(known, shared), max(len(known) - 1, 0))
+            P = model.points[known_rows[at[known[at] == shared]]] if len(known) else model.points[:0]
             a = P - centers[r]
             b = P - centers[s]
             cosang = np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1) + 1e-12)

@@ -461,7 +461,8 @@ def _register_with_cameras(P, C, target, vertices, faces, cfg: RegisterConfig, *
     memo: dict = {}
     T, v, fit = _judge(P, C, P_ref, refined, target, space, cfg, noise, threads=threads, rng=rng, timings=timings, memo=memo)
     candidates = res.evaluated
-    if cfg.search_retry and prior is None and any(k not in _OBSERVABILITY_CHECKS for k, _ in v.failures):
+    if cfg.search_retry and prior is None and v.failures and (
+            cfg.search_retry_on_weak or any(k not in _OBSERVABILITY_CHECKS for k, _ in v.failures)):
         # the fit fails on its residuals, free space, margin or convergence: the grid search
         # likely missed the true pose's basin (its table scores it a few mm and degrees off)
         cfg2 = replace(cfg, search_directions=cfg.search_retry_directions, search_rolls=cfg.search_retry_rolls,

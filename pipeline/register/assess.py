@@ -222,13 +222,15 @@ def fit_terms(points: np.ndarray, T: np.ndarray, target, cfg, noise_cloud: float
     size_ratio = float(np.sqrt(np.mean(np.sum((X - X.mean(axis=0)) ** 2, axis=1)))) / max(expected, 1e-300)
     out = dict(dist=dist, faces=faces, inliers=inl, threshold_mm=thr, expected_rms_mm=expected, noise_mm=noise_mm, rms_mm=rms,
                median_mm=median, size_ratio=size_ratio,
-               inlier_fraction=float(inl.mean()), visible_fraction=1.0, cameras_in_lumen=True, scale=s)
+               inlier_fraction=float(inl.mean()), visible_fraction=1.0, cameras_in_lumen=True, lumen_factor=1.0, scale=s)
     if space is not None and cameras is not None and len(cameras) and inl.any():
         cams = sv.apply(T, np.asarray(cameras, np.float64).reshape(-1, 3))
         path_free = True
         if len(cams) > 1:
             path_free = not space.blocked(cams[:-1], cams[1:], 0.0).any()
-        out["cameras_in_lumen"] = bool(space.in_lumen(cams).all() and path_free)
+        inside = float(space.in_lumen(cams).mean())
+        out["cameras_in_lumen"] = bool(inside == 1.0 and path_free)
+        out["lumen_factor"] = lumen_factor(inside, path_free, cfg)
         idx = np.flatnonzero(inl)
         if len(idx) > cfg.assess_visibility_points:
             idx = idx[np.linspace(0, len(idx) - 1, cfg.assess_visibility_points).astype(int)]
@@ -238,8 +240,8 @@ def fit_terms(points: np.ndarray, T: np.ndarray, target, cfg, noise_cloud: float
             seen |= ~space.blocked(c, X[idx], thr + 0.02 * np.linalg.norm(X[idx] - c, axis=1).max())
         out["visible_fraction"] = float(seen.mean())
     # continuous fit score in [0, 1]: a kernel of the residuals (1 at 0, 0 beyond the inlier
-    # threshold) times the visible fraction, 0 with a camera outside the lumen or a cloud too
-    # small for its residual allowance to tell shapes apart
+    # threshold) times the visible fraction and the free-space factor, 0 for a cloud too small
+    # for its residual allowance to tell shapes apart
     out["big_enough"] = size_ratio >= cfg.assess_min_size_ratio
     out["fit_score"] = fit_score_at(out, thr)
     if observability:
@@ -253,7 +255,13 @@ def fit_terms(points: np.ndarray, T: np.ndarray, target, cfg, noise_cloud: float
 def fit_score_at(f: dict, threshold_mm: float) -> float:
     """The fit score of :func:`fit_terms`' ``f`` with the residual kernel cut at ``threshold_mm``."""
     kern = float(np.mean(np.maximum(0.0, 1.0 - (f["dist"] / max(threshold_mm, 1e-300)) ** 2)))
-    return kern * f["visible_fraction"] * float(f["cameras_in_lumen"]) * float(f["big_enough"])
+    return kern * f["visible_fraction"] * f["lumen_factor"] * float(f["big_enough"])
+
+
+def lumen_factor(inside_fraction: float, path_free: bool, cfg) -> float:
+    """The fit score's free-space factor: the fraction of the cameras in the CT lumen, 0 below
+    ``cfg.lumen_min_camera_fraction`` or with a wall between consecutive cameras."""
+    return inside_fraction if path_free and inside_fraction >= cfg.lumen_min_camera_fraction else 0.0
 
 
 def compared_score(f: dict, f_ref: dict) -> float:

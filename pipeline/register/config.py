@@ -66,8 +66,11 @@ class RegisterConfig:
     """Fraction of matches (smallest distances) kept by the coarse and refine stages."""
 
     # --- search with camera centres (pipeline.register.search.camera_search) ---------------
-    search_positions: int = 3000
-    """Most interior CT positions tried for the cameras' centroid (the grid coarsens to fit)."""
+    search_positions: int = 12000
+    """Most interior CT positions tried for the cameras' centroid (the grid coarsens to fit). A
+    narrow lumen (a 3 mm nasal meatus) needs positions ~2 mm apart: the depths along grazing
+    rays change by several mm within one grid step, and the true pose's neighbours on a
+    coarser grid score like noise."""
 
     search_cube_cells: int = 12
     """Cube-map cells per face side of the per-position depth tables (6 n^2 directions)."""
@@ -93,7 +96,7 @@ class RegisterConfig:
     search_climb: int = 2000
     """Hypotheses (best by exact rays) improved by random hill climbing off the grid."""
 
-    search_climb_rounds: int = 6
+    search_climb_rounds: int = 8
     """Rounds of that hill climbing (one perturbation per hypothesis and round)."""
 
     search_verify: int = 300
@@ -115,6 +118,10 @@ class RegisterConfig:
     """Without a prior: when the verdict fails on the fit itself (residuals, free space, margin,
     convergence; not on observability alone), search once more with the ``search_retry_*``
     settings and another seed, and judge the best start of both searches."""
+
+    search_retry_on_weak: bool = True
+    """Also search once more when the verdict fails on observability alone: a narrow lumen's
+    wrong pose can fit as well as a weakly observable true one."""
 
     search_retry_directions: int = 240
     """The second search's viewing directions (``search_directions``)."""
@@ -212,6 +219,13 @@ class RegisterConfig:
     assess_min_visible_fraction: float = 0.9
     """With camera centres: a result where fewer inliers are visible from a camera (no CT wall in
     between) fails."""
+
+    lumen_min_camera_fraction: float = 1.0
+    """Poses compete (the search's verification, the ranking of the refined starts, the margin)
+    when at least this fraction of the camera centres lie in the CT lumen, their fit score scaled
+    by the fraction. The verdict requires every camera in the lumen whatever this says. Below 1,
+    a camera path that leaves an incomplete CT surface through a missing patch does not put the
+    true pose out of the competition."""
 
     assess_visibility_points: int = 1500
     """Inliers tested for visibility (evenly spread)."""

@@ -18,6 +18,7 @@ camera in the tissue between patches is walled in.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,6 +73,11 @@ class LumenTable:
     """Cube-map cells per face side."""
     spacing_mm: float
     """Grid spacing of the positions."""
+
+    @functools.cached_property
+    def log_depth(self) -> np.ndarray:
+        """(J, 6 n^2) float32 log of ``depth_mm``, C-contiguous (what the search's scoring reads)."""
+        return np.ascontiguousarray(np.log(self.depth_mm), np.float32)
 
 
 class FreeSpace:

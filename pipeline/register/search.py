@@ -257,41 +257,40 @@ def table_scores_numpy(log_depth: np.ndarray, jj: np.ndarray, cells: np.ndarray,
     return np.where((med >= log_s[0]) & (med <= log_s[1]), cnt - dev / tol, -np.inf)
 
 
+def table_top_numpy(scores: np.ndarray, keep: int) -> tuple[np.ndarray, np.ndarray]:
+    """(flat indices, scores) of the ``keep`` best finite entries of ``scores`` (J, R), by score
+    descending, then flat index ascending (a strict order: no tie is left to chance). The oracle
+    of the C++ selection the search runs (``_core.ray_table_top``)."""
+    flat = np.asarray(scores, np.float64).ravel()
+    idx = np.flatnonzero(np.isfinite(flat))
+    order = np.lexsort((idx, -flat[idx]))[:keep]
+    return idx[order], flat[idx[order]]
+
+
 def _score_table(table, rays: _Rays, sup: np.ndarray, R: np.ndarray, pos: np.ndarray, log_s, cfg, *,
                  kernel: bool = True) -> np.ndarray:
     """(K,2) (position index, rotation index) of the ``cfg.search_keep`` best hypotheses by the
-    table's depths along ``cfg.search_rays`` rays (robust agreement of their log scales), in
-    chunks of positions so that memory stays bounded. ``kernel=False`` scores with
-    :func:`table_scores_numpy` (the oracle: the same keys, about 4x slower)."""
+    table's depths along ``cfg.search_rays`` rays (robust agreement of their log scales), best
+    first. ``kernel=False`` scores with :func:`table_scores_numpy` and selects with
+    :func:`table_top_numpy` (the oracles: the same keys in the same order, many times slower
+    and with the whole (positions, rotations) array in memory)."""
     from pipeline.spatial import _core
 
-    log_depth = np.ascontiguousarray(np.log(table.depth_mm), np.float32)
+    log_depth = table.log_depth
     sub1 = sup[_spread_subset(rays.d[sup], cfg.search_rays)]
     idx1 = np.ascontiguousarray(cube_index(np.einsum("rij,mj->rmi", R, rays.d[sub1]), table.n), np.int64)
     logL1 = np.log(rays.L[sub1])
     w1 = rays.L[sub1] / np.median(rays.L[sub1])
-    keep_n = cfg.search_keep
-    best_score = np.full(0, -np.inf)
-    best_key = np.zeros((0, 2), np.int64)
-    chunk = max(1, int(3_000_000 // max(idx1.size, 1)))
-    for a in range(0, len(pos), chunk):
-        jj = np.ascontiguousarray(pos[a:a + chunk], np.int64)
-        if kernel:
-            score = _core.ray_table_scores(log_depth, jj, idx1, logL1, w1, float(cfg.search_log_tolerance),
-                                           float(log_s[0]), float(log_s[1]), int(cfg.threads)).ravel()
-        else:
-            score = table_scores_numpy(log_depth, jj, idx1, logL1, w1, cfg.search_log_tolerance, log_s).ravel()
-        if len(score) > keep_n:
-            top = np.argpartition(-score, keep_n - 1)[:keep_n]
-        else:
-            top = np.arange(len(score))
-        key = np.stack([jj[top // len(R)], top % len(R)], -1)
-        best_score = np.concatenate([best_score, score[top]])
-        best_key = np.concatenate([best_key, key])
-        if len(best_score) > keep_n:
-            sel = np.argpartition(-best_score, keep_n - 1)[:keep_n]
-            best_score, best_key = best_score[sel], best_key[sel]
-    return best_key[np.isfinite(best_score)]
+    jj = np.ascontiguousarray(pos, np.int64)
+    if kernel:
+        flat, _ = _core.ray_table_top(log_depth, jj, idx1, logL1, w1, float(cfg.search_log_tolerance),
+                                      float(log_s[0]), float(log_s[1]), int(cfg.search_keep), int(cfg.threads))
+    else:  # in chunks of positions: the (J, R, M) gather of all at once would not fit in memory
+        chunk = max(1, int(3_000_000 // max(idx1.size, 1)))
+        scores = np.concatenate([table_scores_numpy(log_depth, jj[a:a + chunk], idx1, logL1, w1, cfg.search_log_tolerance,
+                                                    log_s) for a in range(0, len(jj), chunk)])
+        flat, _ = table_top_numpy(scores, cfg.search_keep)
+    return np.stack([jj[flat // len(R)], flat % len(R)], -1)
 
 
 def _climb(table, space: FreeSpace, rays: _Rays, sup: np.ndarray, Xh: np.ndarray, Rh: np.ndarray, log_s, cfg,
@@ -343,7 +342,7 @@ def _verify(P: np.ndarray, C: np.ndarray, Ts: np.ndarray, target, space: FreeSpa
     free = np.ones(len(Ts), bool)
     if len(C) > 1:
         free &= ~space.blocked(cams[:, :-1].reshape(-1, 3), cams[:, 1:].reshape(-1, 3), 0.0).reshape(len(Ts), -1).any(axis=1)
-    inside = space.in_lumen(cams.reshape(-1, 3)).reshape(len(Ts), -1).all(axis=1)
+    inside = space.in_lumen(cams.reshape(-1, 3)).reshape(len(Ts), -1).mean(axis=1) >= cfg.lumen_min_camera_fraction
     ok_s = (s_h >= np.exp(log_s[0])) & (s_h <= np.exp(log_s[1]))
     score3 = np.where(free & inside & ok_s, -rms_cloud / size_cloud, -np.inf)
     return Ts, score3, rms_cloud, s_h * size_cloud

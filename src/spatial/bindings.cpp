@@ -140,8 +140,10 @@ using LogDepth = nb::ndarray<const float, nb::ndim<2>, nb::c_contig, nb::device:
 using Cells = nb::ndarray<const int64_t, nb::ndim<2>, nb::c_contig, nb::device::cpu>;
 using Vec = nb::ndarray<const double, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
 
-nb::ndarray<nb::numpy, double> ray_table_scores(LogDepth log_depth, Ids positions, Cells cells, Vec log_length,
-                                                Vec weight, double tol, double log_lo, double log_hi, int threads) {
+// Checks the shapes and ranges of a ray-table call and fills its input (the arrays must outlive it).
+spatial::RayTableInput ray_table_input(const LogDepth& log_depth, const Ids& positions, const Cells& cells,
+                                       const Vec& log_length, const Vec& weight, double tol, double log_lo,
+                                       double log_hi) {
   const int64_t n_all = static_cast<int64_t>(log_depth.shape(0));
   const int64_t C = static_cast<int64_t>(log_depth.shape(1));
   const int64_t J = static_cast<int64_t>(positions.shape(0));
@@ -157,14 +159,38 @@ nb::ndarray<nb::numpy, double> ray_table_scores(LogDepth log_depth, Ids position
   const int64_t* cl = cells.data();
   for (int64_t i = 0; i < R * M; ++i)
     if (cl[i] < 0 || cl[i] >= C) throw std::invalid_argument("cells out of range of log_depth's columns");
-  double* out = alloc<double>(static_cast<size_t>(J * R));
-  auto a_out = owned(out, {static_cast<size_t>(J), static_cast<size_t>(R)});
+  return spatial::RayTableInput{log_depth.data(), C, pos, J, cl, R, M, log_length.data(), weight.data(), tol, log_lo, log_hi};
+}
+
+nb::ndarray<nb::numpy, double> ray_table_scores(LogDepth log_depth, Ids positions, Cells cells, Vec log_length,
+                                                Vec weight, double tol, double log_lo, double log_hi, int threads) {
+  const spatial::RayTableInput in = ray_table_input(log_depth, positions, cells, log_length, weight, tol, log_lo, log_hi);
+  double* out = alloc<double>(static_cast<size_t>(in.n_positions * in.n_rotations));
+  auto a_out = owned(out, {static_cast<size_t>(in.n_positions), static_cast<size_t>(in.n_rotations)});
   {
     nb::gil_scoped_release release;
-    spatial::RayTableInput in{log_depth.data(), C, pos, J, cl, R, M, log_length.data(), weight.data(), tol, log_lo, log_hi};
     spatial::ray_table_scores(in, out, threads);
   }
   return a_out;
+}
+
+nb::tuple ray_table_top(LogDepth log_depth, Ids positions, Cells cells, Vec log_length, Vec weight, double tol,
+                        double log_lo, double log_hi, int64_t keep, int threads) {
+  const spatial::RayTableInput in = ray_table_input(log_depth, positions, cells, log_length, weight, tol, log_lo, log_hi);
+  if (keep < 0) throw std::invalid_argument("keep must be >= 0");
+  std::vector<spatial::ScoredKey> kept;
+  {
+    nb::gil_scoped_release release;
+    kept = spatial::ray_table_top(in, keep, threads);
+  }
+  const size_t n = kept.size();
+  int64_t* idx = alloc<int64_t>(std::max<size_t>(n, 1));
+  double* sc = alloc<double>(std::max<size_t>(n, 1));
+  for (size_t i = 0; i < n; ++i) {
+    idx[i] = kept[i].index;
+    sc[i] = kept[i].score;
+  }
+  return nb::make_tuple(owned(idx, {n}), owned(sc, {n}));
 }
 
 }  // namespace
@@ -203,6 +229,11 @@ NB_MODULE(_core, m) {
         "Scores (J, R) of the registration search's (position, rotation) hypotheses: log_depth "
         "(J_all, C) float32, positions (J,) int64 rows, cells (R, M) int64 cube-map cells, "
         "log_length and weight (M,) float64. Bit-identical to the numpy expression of "
-        "pipeline.register.search._score_table.");
+        "pipeline.register.search.table_scores_numpy.");
+  m.def("ray_table_top", &ray_table_top, "log_depth"_a, "positions"_a, "cells"_a, "log_length"_a, "weight"_a,
+        "tol"_a, "log_lo"_a, "log_hi"_a, "keep"_a, "threads"_a = 0,
+        "The `keep` best finite scores of ray_table_scores without the (J, R) array: (flat "
+        "indices j * R + r (J,) int64, scores) ordered by score descending, then index "
+        "ascending (pipeline.register.search.table_top_numpy is the oracle).");
   m.def("build_info", []() { return std::string("endorecon spatial core, C++17"); });
 }

@@ -6,9 +6,12 @@
 #pragma once
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstdint>
 #include <limits>
+#include <mutex>
+#include <queue>
 #include <vector>
 
 #include "parallel.hpp"
@@ -27,44 +30,133 @@ struct RayTableInput {
   double tol, log_lo, log_hi;
 };
 
+namespace detail {
+
+// Score of position row `row` under the rotation whose cells are `c` (M of them); `lr` and
+// `sorted` are scratch of M entries. The median is numpy's: the middle value, or the mean of
+// the two middle values. Each value goes to its rank (the values below it, and the equal ones
+// before it): a permutation into sorted order without data-dependent branches, which on a
+// dozen rays is several times cheaper than a sort that mispredicts half its comparisons.
+inline double ray_score(const RayTableInput& in, const float* row, const int64_t* c, double* lr,
+                        double* sorted) {
+  const int64_t M = in.n_rays;
+  for (int64_t m = 0; m < M; ++m) lr[m] = static_cast<double>(row[c[m]]) - in.log_length[m];
+  for (int64_t m = 0; m < M; ++m) {
+    const double x = lr[m];
+    int64_t rank = 0;
+    for (int64_t k = 0; k < m; ++k) rank += lr[k] <= x;
+    for (int64_t k = m + 1; k < M; ++k) rank += lr[k] < x;
+    sorted[rank] = x;
+  }
+  const int64_t h = M / 2;
+  const double med = (M % 2) ? sorted[h] : (sorted[h - 1] + sorted[h]) / 2.0;
+  if (!(med >= in.log_lo && med <= in.log_hi)) return -std::numeric_limits<double>::infinity();
+  int64_t cnt = 0;
+  // in ray order: numpy reduces the gathered (J, R, M) array, whose ray axis its fancy
+  // indexing lays out outermost in memory, one ray at a time (no pairwise summation)
+  double sum = 0.0;
+  for (int64_t m = 0; m < M; ++m) {
+    const double dev = std::abs(lr[m] - med) * in.weight[m];
+    cnt += dev < in.tol;
+    sum += std::min(dev, in.tol);
+  }
+  const double dv = sum / static_cast<double>(M);
+  return static_cast<double>(cnt) - dv / in.tol;
+}
+
+// Scratch of M doubles on the stack for the usual dozen rays, on the heap beyond.
+struct Scratch {
+  std::array<double, 64> a{}, b{};
+  std::vector<double> va, vb;
+  double* lr;
+  double* sorted;
+  explicit Scratch(int64_t M) {
+    if (M <= 64) {
+      lr = a.data();
+      sorted = b.data();
+    } else {
+      va.resize(M);
+      vb.resize(M);
+      lr = va.data();
+      sorted = vb.data();
+    }
+  }
+};
+
+}  // namespace detail
+
 // out (J, R): count of rays within tol of the median log scale minus the mean clipped deviation
 // over tol; -inf where the median scale lies outside [log_lo, log_hi].
 inline void ray_table_scores(const RayTableInput& in, double* out, int threads) {
-  const int64_t R = in.n_rotations, M = in.n_rays;
+  const int64_t R = in.n_rotations;
   parallel_for(in.n_positions, threads, 8, [&](int64_t begin, int64_t end) {
-    std::vector<double> lr(M), sorted(M), clipped(M);
+    detail::Scratch s(in.n_rays);
+    for (int64_t j = begin; j < end; ++j) {
+      const float* row = in.log_depth + in.positions[j] * in.n_cells;
+      for (int64_t r = 0; r < R; ++r)
+        out[j * R + r] = detail::ray_score(in, row, in.cells + r * in.n_rays, s.lr, s.sorted);
+    }
+  });
+}
+
+// A kept hypothesis: its score and flat index j * R + r (j into the positions scored).
+struct ScoredKey {
+  double score;
+  int64_t index;
+};
+
+// The strict order of the selection: higher score first, then lower index. With no ties left,
+// the kept set and its order do not depend on how the work was split.
+inline bool better(const ScoredKey& a, const ScoredKey& b) {
+  return a.score > b.score || (a.score == b.score && a.index < b.index);
+}
+
+// The `keep` best finite-scored hypotheses of ray_table_scores, best first (never the whole
+// (J, R) array: memory stays O(keep) per block of positions).
+inline std::vector<ScoredKey> ray_table_top(const RayTableInput& in, int64_t keep, int threads) {
+  const int64_t R = in.n_rotations, J = in.n_positions;
+  std::vector<ScoredKey> kept;
+  if (keep <= 0 || J == 0 || R == 0) return kept;
+  std::mutex mu;
+  // about 64 blocks of positions (their size depends on J alone): each keeps its own best `keep`
+  // in a heap whose top is the worst kept, and hands them over when done
+  const int64_t block = std::max<int64_t>(8, (J + 63) / 64);
+  parallel_for(J, threads, block, [&](int64_t begin, int64_t end) {
+    detail::Scratch s(in.n_rays);
+    std::priority_queue<ScoredKey, std::vector<ScoredKey>, decltype(&better)> heap(&better);
     for (int64_t j = begin; j < end; ++j) {
       const float* row = in.log_depth + in.positions[j] * in.n_cells;
       for (int64_t r = 0; r < R; ++r) {
-        const int64_t* c = in.cells + r * M;
-        for (int64_t m = 0; m < M; ++m) lr[m] = static_cast<double>(row[c[m]]) - in.log_length[m];
-        double med;
-        sorted = lr;
-        const int64_t h = M / 2;
-        std::nth_element(sorted.begin(), sorted.begin() + h, sorted.end());
-        if (M % 2) {
-          med = sorted[h];
-        } else {
-          const double lo = *std::max_element(sorted.begin(), sorted.begin() + h);
-          med = (lo + sorted[h]) / 2.0;
+        const double sc = detail::ray_score(in, row, in.cells + r * in.n_rays, s.lr, s.sorted);
+        if (!std::isfinite(sc)) continue;
+        const ScoredKey k{sc, j * R + r};
+        if (static_cast<int64_t>(heap.size()) < keep) {
+          heap.push(k);
+        } else if (better(k, heap.top())) {
+          heap.pop();
+          heap.push(k);
         }
-        int64_t cnt = 0;
-        for (int64_t m = 0; m < M; ++m) {
-          const double dev = std::abs(lr[m] - med) * in.weight[m];
-          cnt += dev < in.tol;
-          clipped[m] = std::min(dev, in.tol);
-        }
-        // in ray order: numpy reduces the gathered (J, R, M) array, whose ray axis its fancy
-        // indexing lays out outermost in memory, one ray at a time (no pairwise summation)
-        double sum = 0.0;
-        for (int64_t m = 0; m < M; ++m) sum += clipped[m];
-        const double dv = sum / static_cast<double>(M);
-        const double score = static_cast<double>(cnt) - dv / in.tol;
-        out[j * R + r] = (med >= in.log_lo && med <= in.log_hi) ? score
-                                                                 : -std::numeric_limits<double>::infinity();
       }
     }
+    std::vector<ScoredKey> mine;
+    mine.reserve(heap.size());
+    while (!heap.empty()) {
+      mine.push_back(heap.top());
+      heap.pop();
+    }
+    std::lock_guard<std::mutex> lock(mu);
+    kept.insert(kept.end(), mine.begin(), mine.end());
+    if (static_cast<int64_t>(kept.size()) > 4 * keep) {  // bound the pool between merges
+      std::nth_element(kept.begin(), kept.begin() + (keep - 1), kept.end(), better);
+      kept.resize(keep);
+    }
   });
+  if (static_cast<int64_t>(kept.size()) > keep) {
+    std::nth_element(kept.begin(), kept.begin() + (keep - 1), kept.end(), better);
+    kept.resize(keep);
+  }
+  std::sort(kept.begin(), kept.end(), better);
+  return kept;
 }
 
 }  // namespace spatial

@@ -147,3 +147,35 @@ def test_more_refinement_passes_recover_pixels_whose_coarse_answer_was_off(plane
     ok = three > 0
     rel = np.abs(three[ok] - depths[0][ok]) / depths[0][ok]
     assert np.median(rel) < 0.01
+
+
+def _path_model(n_views: int, rng):
+    """Views along a line looking at a wall, each seeing the sparse points within a window."""
+    from pipeline.dense.views import SparseModel, View
+
+    X = np.stack([rng.uniform(-2, n_views * 0.1 + 2, 4000), rng.uniform(-1, 1, 4000), np.full(4000, 5.0)], 1)
+    views = []
+    for i in range(n_views):
+        c = np.array([i * 0.1, 0.0, 0.0])
+        T = np.eye(4)
+        T[:3, 3] = -c
+        seen = np.flatnonzero(np.abs(X[:, 0] - c[0]) < 1.5 + rng.uniform(0, 0.5))
+        seen = seen[rng.random(len(seen)) < 0.7]
+        views.append(View(f"{i:04d}.png", np.eye(3), T, np.zeros((4, 4), np.float32), point_ids=(seen + 100).astype(np.int64)))
+    return SparseModel(views, X, {i + 100: i for i in range(len(X))}, (4, 4))
+
+
+def test_source_selection_equals_the_all_pairs_oracle_and_stays_linear_on_long_paths():
+    from pipeline.dense.views import MAX_SOURCE_CANDIDATES, select_sources
+
+    rng = np.random.default_rng(0)
+    small = _path_model(MAX_SOURCE_CANDIDATES + 1, rng)
+    for args in ((4, 1.0, 0), (6, 0.5, 2), (8, 3.0, 3)):
+        assert select_sources(small, *args) == select_sources(small, *args, max_candidates=None), args
+    long = _path_model(400, rng)
+    fast = select_sources(long, 6, 0.5, 2)
+    every = select_sources(long, 6, 0.5, 2, max_candidates=None)
+    # on a long path the views sharing the most points are the neighbours: the same choice
+    same = np.mean([set(a) == set(b) for a, b in zip(fast, every)])
+    assert same >= 0.95, same
+    assert all(len(a) == 6 for a in fast)

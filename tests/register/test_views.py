@@ -298,6 +298,29 @@ def test_table_score_kernel_matches_its_numpy_oracle_bit_for_bit():
         _core.ray_table_scores(log_depth, np.array([300]), cells, log_len, w, 0.1, -1.0, 1.0, 1)
 
 
+def test_table_top_kernel_matches_its_numpy_oracle_ties_and_order_included():
+    from pipeline.spatial import _core
+    from pipeline.register.search import table_scores_numpy, table_top_numpy
+
+    rng = np.random.default_rng(1)
+    # few distinct depths: many equal scores, so the tie-break (lower flat index) decides
+    log_depth = np.log(rng.integers(1, 4, size=(200, 864)).astype(np.float64)).astype(np.float32)
+    cells = rng.integers(0, 864, size=(300, 12))
+    log_len = np.log(rng.uniform(0.8, 3, 12))
+    w = np.exp(log_len) / np.median(np.exp(log_len))
+    for jj in (rng.choice(200, 150), np.arange(3), np.arange(0)):
+        ref_scores = table_scores_numpy(log_depth, jj, cells, log_len, w, 0.2, (-0.5, 0.5))
+        for keep in (0, 1, 17, 5000, 10 ** 6):
+            ref_i, ref_s = table_top_numpy(ref_scores, keep)
+            for threads in (1, 2):
+                got_i, got_s = _core.ray_table_top(log_depth, jj, cells, log_len, w, 0.2, -0.5, 0.5, keep, threads)
+                assert np.array_equal(ref_i, got_i) and np.array_equal(ref_s, got_s), (len(jj), keep, threads)
+        assert np.all(np.isfinite(ref_s)) and len(ref_i) <= np.isfinite(ref_scores).sum()
+        if len(jj) > 100:  # ties were tested
+            fin = ref_scores[np.isfinite(ref_scores)]
+            assert 0 < len(np.unique(fin)) < 0.2 * len(fin)
+
+
 def test_search_keeps_the_same_hypotheses_with_the_kernel(airway):
     from pipeline.register import search as se
 
@@ -310,6 +333,7 @@ def test_search_keeps_the_same_hypotheses_with_the_kernel(airway):
     prior = se.Prior(v.T_ct_from_cloud)
     for pr in (None, prior):
         R, pos, log_s = se._search_space(table, rays, cfg, pr, np.random.default_rng(0))
+        pos = pos[:: max(1, len(pos) // 1500)]  # the oracle holds every score in memory
         a = se._score_table(table, rays, sup, R, pos, log_s, cfg, kernel=True)
         b = se._score_table(table, rays, sup, R, pos, log_s, cfg, kernel=False)
         assert len(a) > 0 and np.array_equal(a, b)
