@@ -279,6 +279,32 @@ def test_fit_scores_of_different_scales_compare_on_one_band():
     assert not a.success and "a cloud this small fits any wall" in a.failure_reason
 
 
+def test_a_camera_beyond_a_missing_patch_scales_the_fit_only_when_allowed():
+    V, F = _capped_tube(False, True)
+    target, space = Target.from_mesh(V, F), FreeSpace(V, F)
+    c = V[F].mean(axis=1)
+    P = c[(c[:, 0] < -5.0) & (np.abs(c[:, 2]) < 15)]  # the wall opposite the window
+    inside = np.array([[0.0, 0.0, -4.0], [0.0, 0.0, 0.0], [0.0, 0.0, 4.0]])
+    beyond = np.array([[10.0, 0.0, 0.0]])  # out through the window: no wall crossed, none around it
+    assert space.in_lumen(inside).all() and not space.in_lumen(beyond).any()
+    assert not space.blocked(inside[-1], beyond, 0.0).any()
+    cams = np.vstack([inside, beyond])
+    T, noise = np.eye(4), 0.05
+    strict = RegisterConfig()
+    f3 = fit_terms(P, T, target, strict, noise, space=space, cameras=inside)
+    f4 = fit_terms(P, T, target, strict, noise, space=space, cameras=cams)
+    assert f3["cameras_in_lumen"] and f3["fit_score"] > 0.5
+    assert not f4["cameras_in_lumen"] and f4["fit_score"] == 0.0
+    for frac, factor in ((0.75, 0.75), (0.8, 0.0)):
+        cfg = RegisterConfig(lumen_min_camera_fraction=frac)
+        f = fit_terms(P, T, target, cfg, noise, space=space, cameras=cams)
+        assert f["lumen_factor"] == factor and not f["cameras_in_lumen"]
+        assert f["fit_score"] == pytest.approx(factor * f3["fit_score"] * f["visible_fraction"] / f3["visible_fraction"])
+        # the verdict still wants every camera in the lumen
+        a = assess_pose(P, T, target, cfg, space=space, cameras=cams, noise_cloud=noise)
+        assert not a.success and "a camera lies outside the CT lumen" in a.failure_reason
+
+
 def test_table_score_kernel_matches_its_numpy_oracle_bit_for_bit():
     from pipeline.spatial import _core
     from pipeline.register.search import table_scores_numpy
@@ -353,8 +379,11 @@ def test_second_search_recovers_a_pose_the_first_missed(airway):
     the second, finer one (on by default) finds it and the verdict passes."""
     V, F, target, space, maker = airway
     v = _observable_view(maker, 2, min_eig=0.03)
+    # 6 climbing rounds: with 8 the refinement of this first search's starts (all >= 20 mm off)
+    # happens to land on the pose, and the second search would not be needed
     cfg = RegisterConfig(threads=2, search_positions=800, search_directions=4, search_rolls=2, search_keep=200,
-                         search_climb=100, search_retry_directions=60, search_retry_rolls=10, search_retry_keep=2000)
+                         search_climb=100, search_climb_rounds=6, search_retry_directions=60, search_retry_rolls=10,
+                         search_retry_keep=2000)
     first = camera_search(v.points, v.cameras_cloud, target, space, cfg, threads=2)
     assert min(registration_errors_mm(h.T_ct_from_cloud, v)[0] for h in first.hypotheses) > 5.0
     reg = register_points(v.points, target.tree, V, F, cfg, target=target, cameras=v.cameras_cloud, space=space)
