@@ -116,8 +116,9 @@ class RegisterConfig:
 
     search_retry: bool = True
     """Without a prior: when the verdict fails on the fit itself (residuals, free space, margin,
-    convergence; not on observability alone), search once more with the ``search_retry_*``
-    settings and another seed, and judge the best start of both searches."""
+    convergence; on observability alone too with ``search_retry_on_weak``), search once more
+    with the ``search_retry_*`` settings and another seed, and judge the best start of both
+    searches."""
 
     search_retry_on_weak: bool = True
     """Also search once more when the verdict fails on observability alone: a narrow lumen's
