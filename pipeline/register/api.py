@@ -463,8 +463,9 @@ def _register_with_cameras(P, C, target, vertices, faces, cfg: RegisterConfig, *
     candidates = res.evaluated
     if cfg.search_retry and prior is None and v.failures and (
             cfg.search_retry_on_weak or any(k not in _OBSERVABILITY_CHECKS for k, _ in v.failures)):
-        # the fit fails on its residuals, free space, margin or convergence: the grid search
-        # likely missed the true pose's basin (its table scores it a few mm and degrees off)
+        # the fit fails on its residuals, free space, margin or convergence (or, in a narrow
+        # lumen, a wrong pose fails only as weakly observable): the grid search likely missed
+        # the true pose's basin (its table scores it a few mm and degrees off)
         cfg2 = replace(cfg, search_directions=cfg.search_retry_directions, search_rolls=cfg.search_retry_rolls,
                        search_keep=cfg.search_retry_keep, search_log_tolerance=cfg.search_retry_log_tolerance)
         t2: dict[str, float] = {}

@@ -287,8 +287,9 @@ def _score_table(table, rays: _Rays, sup: np.ndarray, R: np.ndarray, pos: np.nda
                                       float(log_s[0]), float(log_s[1]), int(cfg.search_keep), int(cfg.threads))
     else:  # in chunks of positions: the (J, R, M) gather of all at once would not fit in memory
         chunk = max(1, int(3_000_000 // max(idx1.size, 1)))
-        scores = np.concatenate([table_scores_numpy(log_depth, jj[a:a + chunk], idx1, logL1, w1, cfg.search_log_tolerance,
-                                                    log_s) for a in range(0, len(jj), chunk)])
+        scores = np.concatenate([np.zeros((0, len(R)))] + [
+            table_scores_numpy(log_depth, jj[a:a + chunk], idx1, logL1, w1, cfg.search_log_tolerance, log_s)
+            for a in range(0, len(jj), chunk)])
         flat, _ = table_top_numpy(scores, cfg.search_keep)
     return np.stack([jj[flat // len(R)], flat % len(R)], -1)
 
