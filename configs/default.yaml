@@ -591,8 +591,11 @@ register:
   refine_iterations: 25
   # Fraction of matches (smallest distances) kept by the coarse and refine stages.
   trim_fraction: 0.7
-  # Most interior CT positions tried for the cameras' centroid (the grid coarsens to fit).
-  search_positions: 3000
+  # Most interior CT positions tried for the cameras' centroid (the grid coarsens to fit). A
+  # narrow lumen (a 3 mm nasal meatus) needs positions ~2 mm apart: the depths along grazing
+  # rays change by several mm within one grid step, and the true pose's neighbours on a
+  # coarser grid score like noise.
+  search_positions: 12000
   # Cube-map cells per face side of the per-position depth tables (6 n^2 directions).
   search_cube_cells: 12
   # Directions tried for the cameras' mean viewing direction (Fibonacci sphere).
@@ -610,7 +613,7 @@ register:
   # Hypotheses (best by exact rays) improved by random hill climbing off the grid.
   search_climb: 2000
   # Rounds of that hill climbing (one perturbation per hypothesis and round).
-  search_climb_rounds: 6
+  search_climb_rounds: 8
   # Hypotheses refined together by a short trimmed ICP and checked for the camera path's free space.
   search_verify: 300
   # Iterations of that batched ICP.
@@ -622,9 +625,13 @@ register:
   # Distinct starts refined by ICP (the runner-up gives the margin).
   search_starts: 12
   # Without a prior: when the verdict fails on the fit itself (residuals, free space, margin,
-  # convergence; not on observability alone), search once more with the ``search_retry_*``
-  # settings and another seed, and judge the best start of both searches.
+  # convergence; on observability alone too with ``search_retry_on_weak``), search once more
+  # with the ``search_retry_*`` settings and another seed, and judge the best start of both
+  # searches.
   search_retry: true
+  # Also search once more when the verdict fails on observability alone: a narrow lumen's
+  # wrong pose can fit as well as a weakly observable true one.
+  search_retry_on_weak: true
   # The second search's viewing directions (``search_directions``).
   search_retry_directions: 240
   # The second search's rolls per direction (``search_rolls``).
@@ -692,6 +699,12 @@ register:
   # With camera centres: a result where fewer inliers are visible from a camera (no CT wall in
   # between) fails.
   assess_min_visible_fraction: 0.9
+  # Poses compete (the search's verification, the ranking of the refined starts, the margin)
+  # when at least this fraction of the camera centres lie in the CT lumen, their fit score scaled
+  # by the fraction. The verdict requires every camera in the lumen whatever this says. Below 1,
+  # a camera path that leaves an incomplete CT surface through a missing patch does not put the
+  # true pose out of the competition.
+  lumen_min_camera_fraction: 1.0
   # Inliers tested for visibility (evenly spread).
   assess_visibility_points: 1500
   # An alternative pose farther than this (RMS over the cloud, CT mm) is distinct: its fit
