@@ -35,8 +35,9 @@ namespace detail {
 // Score of position row `row` under the rotation whose cells are `c` (M of them); `lr` and
 // `sorted` are scratch of M entries. The median is numpy's: the middle value, or the mean of
 // the two middle values. Each value goes to its rank (the values below it, and the equal ones
-// before it): a permutation into sorted order without data-dependent branches, which on a
-// dozen rays is several times cheaper than a sort that mispredicts half its comparisons.
+// before it): a permutation into sorted order without data-dependent branches. On a dozen
+// rays that beat an insertion sort, whose comparisons of random values mispredict (the whole
+// selection of 44 M hypotheses: 3.4 s against 2.7 s, measured on a loaded machine).
 inline double ray_score(const RayTableInput& in, const float* row, const int64_t* c, double* lr,
                         double* sorted) {
   const int64_t M = in.n_rays;
