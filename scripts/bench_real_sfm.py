@@ -63,6 +63,8 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "flow-lk11": ("flow end points refined by Lucas-Kanade (11 px window)", {"flow_refine_lk_px": 11}),
     "refine-intrinsics": ("focal length and principal point refined in bundle adjustment", {"refine_intrinsics": True}),
     "tri-2deg": ("smallest triangulation angle 2 deg (was 1)", {"min_tri_angle_deg": 2.0}),
+    "flow-fill3": ("flow on frames whose masked pixels are filled smoothly (no static edge at the field of view or "
+                   "the highlights)", {"flow_fill_masked_px": 3.0}),
     "flow-track4": ("flow tracks end after 4 keyframes (flow error adds up along a track)", {"flow_max_track_frames": 4}),
     "flow-track6": ("flow tracks end after 6 keyframes", {"flow_max_track_frames": 6}),
 }

@@ -102,6 +102,12 @@ class SfmConfig:
     """Refine each tracked point by Lucas-Kanade with a window of this many pixels, started from
     the DIS flow (0 = DIS only)."""
 
+    flow_fill_masked_px: float = 0.0
+    """Fill the pixels outside each frame's mask (the edge of the field of view, the holes of the
+    specular highlights) with a smooth extension of the tissue before the optical flow, at this
+    finest smoothing (px; 0 = off). Those edges stay put while the tissue moves and pull the
+    flow of weak texture towards zero."""
+
     min_fragment_frames: int = 5
     """Keep every model of at least this many registered keyframes as a fragment."""
 

@@ -72,6 +72,35 @@ def dis_flow(preset: str = "medium"):
     return cv2.DISOpticalFlow_create(PRESETS[preset])
 
 
+def fill_masked(gray: np.ndarray, mask: np.ndarray, sigma_px: float = 3.0, levels: int = 4) -> np.ndarray:
+    """``gray`` with the pixels outside ``mask`` replaced by a smooth extension of the inside.
+
+    Optical flow sees the whole image: the edge of the field of view and the holes cut for
+    specular highlights are strong structures that stay put (or move with the light) while the
+    tissue moves, and on weak texture they pull the flow of the nearby tissue towards zero. The
+    masked pixels are filled by normalised convolution (Gaussian-weighted mean of the valid
+    pixels), ``sigma_px`` doubling per level where the finer level has no valid pixel near.
+    """
+    m = mask.astype(np.float32)
+    if m.all() or not m.any():
+        return gray
+    g = gray.astype(np.float32) * m
+    fill = np.zeros_like(g)
+    have = np.zeros(g.shape, bool)
+    sigma = float(sigma_px)
+    for _ in range(levels):
+        den = cv2.GaussianBlur(m, (0, 0), sigma)
+        num = cv2.GaussianBlur(g, (0, 0), sigma)
+        new = (den > 0.05) & ~have
+        fill[new] = num[new] / den[new]
+        have |= new
+        sigma *= 2.0
+    if not have.all():  # farther than the coarsest level reaches: the mean of the valid pixels
+        fill[~have] = float(g.sum() / m.sum())
+    out = np.where(mask, gray, np.clip(np.round(fill), 0, 255).astype(gray.dtype))
+    return out
+
+
 def _sample(flow: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Bilinear sample of an (H, W, 2) flow at (N, 2) points (OpenCV pixel convention)."""
     n = len(pts)
@@ -259,6 +288,7 @@ def track(
     ncc_radius: int = 5,
     overlap_fb_px: float = 1.0,
     max_track_frames: int = 0,
+    fill_masked_px: float = 0.0,
 ) -> FlowTracks:
     """Track grid corners through consecutive frames (see the module docstring).
 
@@ -278,6 +308,8 @@ def track(
         finest_scale: DIS finest pyramid level (0 = full resolution; None = the preset's).
         refine_lk_px: when > 0, refine each flow end point by pyramidal Lucas-Kanade with a
             window of this many pixels (started from the DIS flow), both ways.
+        fill_masked_px: when > 0, the pixels outside each mask are filled (:func:`fill_masked`,
+            this finest smoothing in px) before the flow, the seeding and the patch checks.
     """
     if len(grays) != len(masks):
         raise ValueError("one mask per frame")
@@ -285,6 +317,8 @@ def track(
     out = FlowTracks()
     if not grays:
         return out
+    if fill_masked_px > 0:
+        grays = [fill_masked(g, m, fill_masked_px) for g, m in zip(grays, masks)]
     w = grays[0].shape[1]
     births = _Births()
     pts, _ = grid_corners(np.ascontiguousarray(grays[0]), masks[0], grid_px, min_eig)

@@ -516,7 +516,7 @@ def _match_flow(cfg: SfmConfig, pycolmap, db_path: Path, frames_dir: Path, names
                                refine_lk_px=cfg.flow_refine_lk_px, min_ncc=cfg.flow_min_ncc,
                                min_agreeing=cfg.flow_min_agreeing,
                                min_survival=cfg.flow_min_survival, overlap_fb_px=cfg.flow_overlap_fb_px,
-                               max_track_frames=cfg.flow_max_track_frames)
+                               max_track_frames=cfg.flow_max_track_frames, fill_masked_px=cfg.flow_fill_masked_px)
     del grays, masks
     db = pycolmap.Database.open(db_path)
     try:

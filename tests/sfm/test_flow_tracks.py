@@ -120,3 +120,58 @@ def test_tracks_end_after_max_track_frames():
     assert len(short.matches(0, 2)) > 100 and len(short.matches(0, 3)) == 0
     # ended tracks leave their cells to new ones: the frames keep as many keypoints
     assert min(len(k) for k in short.keypoints) >= 0.9 * min(len(k) for k in free.keypoints)
+
+
+def _static_view(frames):
+    """``frames`` seen through a static circular field of view (black outside) with a static
+    highlight, as an endoscope image: (frames, masks without the highlight, distance to the mask edge)."""
+    h, w = frames[0].shape
+    yy, xx = np.mgrid[:h, :w]
+    fov = np.hypot(xx - w / 2, yy - h / 2) < 0.45 * w
+    blob = np.hypot(xx - 0.62 * w, yy - 0.45 * h) < 6
+    out = []
+    for f in frames:
+        g = f.copy()
+        g[~fov], g[blob] = 0, 255
+        out.append(g)
+    mask = fov & ~(cv2.dilate(blob.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0)
+    return out, [mask] * len(out), cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
+
+
+def test_fill_masked_keeps_the_tissue_and_removes_the_edge():
+    from pipeline.sfm.flow import fill_masked
+
+    frames, _ = _sequence(1)
+    (g,), (mask,), _ = _static_view(frames)
+    filled = fill_masked(g, mask)
+    np.testing.assert_array_equal(filled[mask], g[mask])
+    # across the edge of the field of view the image no longer jumps to black
+    gx = np.abs(np.diff(filled.astype(np.float32), axis=1))
+    edge = mask[:, 1:] ^ mask[:, :-1]
+    assert np.median(gx[edge]) < 0.25 * np.median(np.abs(np.diff(g.astype(np.float32), axis=1))[edge])
+    assert fill_masked(g, np.ones_like(mask)) is g  # nothing masked: the frame itself
+
+
+def test_filling_the_masked_pixels_unpins_the_flow_at_a_static_edge():
+    """The edge of the field of view and a highlight stay put while the tissue moves; the flow of
+    the tissue next to them is pulled towards zero unless the masked pixels are filled."""
+    frames, Hs = _sequence(6)
+    frames, masks, dist = _static_view(frames)
+
+    def near_edge_p90(fill_px):
+        tr = track(frames, masks, grid_px=8, fb_max_px=1.0, fill_masked_px=fill_px)
+        errs = []
+        for k in range(len(frames) - 1):
+            m = tr.matches(k, k + 1)
+            p0 = tr.keypoints[k][m[:, 0]].astype(np.float64)
+            p1 = tr.keypoints[k + 1][m[:, 1]].astype(np.float64)
+            truth = cv2.perspectiveTransform(p0.reshape(-1, 1, 2), Hs[k + 1] @ np.linalg.inv(Hs[k])).reshape(-1, 2)
+            near = dist[np.round(p0[:, 1]).astype(int), np.round(p0[:, 0]).astype(int)] < 12
+            errs.append(np.linalg.norm(p1 - truth, axis=1)[near])
+        e = np.concatenate(errs)
+        assert len(e) > 200
+        return float(np.quantile(e, 0.9))
+
+    plain, filled = near_edge_p90(0.0), near_edge_p90(3.0)
+    # measured: 3.2 px plain, 0.38 px filled
+    assert filled < 0.6 and filled < 0.3 * plain
