@@ -346,6 +346,11 @@ sfm:
   # Refine each tracked point by Lucas-Kanade with a window of this many pixels, started from
   # the DIS flow (0 = DIS only).
   flow_refine_lk_px: 0
+  # Fill the pixels outside each frame's mask (the edge of the field of view, the holes of the
+  # specular highlights) with a smooth extension of the tissue before the optical flow, at this
+  # finest smoothing (px; 0 = off). Those edges stay put while the tissue moves and pull the
+  # flow of weak texture towards zero.
+  flow_fill_masked_px: 0.0
   # Keep every model of at least this many registered keyframes as a fragment.
   min_fragment_frames: 5
   # Also match keyframes 2^k apart (COLMAP's default True). Off: a forward-moving scope
