@@ -349,8 +349,12 @@ sfm:
   # Fill the pixels outside each frame's mask (the edge of the field of view, the holes of the
   # specular highlights) with a smooth extension of the tissue before the optical flow, at this
   # finest smoothing (px; 0 = off). Those edges stay put while the tissue moves and pull the
-  # flow of weak texture towards zero.
-  flow_fill_masked_px: 0.0
+  # flow of weak texture towards zero. Measured against the truth of the realistic phantoms
+  # (``scripts/bench_flow_truth.py``): flow steps off by more than 3 px 30 -> 5 % (procedural
+  # airway), SfM camera centres 0.90 -> 0.34 mm (procedural airway), 0.68 -> 0.24 mm (nasal);
+  # against the original authors' SfM of the real sinus clips 1.17 -> 1.19 % (seq381-part1)
+  # and 0.76 -> 0.84 % (seq35) of the path.
+  flow_fill_masked_px: 3.0
   # Keep every model of at least this many registered keyframes as a fragment.
   min_fragment_frames: 5
   # Also match keyframes 2^k apart (COLMAP's default True). Off: a forward-moving scope
@@ -482,9 +486,18 @@ dense:
   # Costs averaged per pixel over this many best source views (occlusion robustness).
   num_best_sources: 2
   # Side of the NCC window (odd, pixels of the working resolution).
-  ncc_window_px: 5
+  ncc_window_px: 7
   # Source views seeing the shared sparse points under a smaller angle are not chosen.
   min_tri_angle_deg: 1.0
+  # Match on images minus their local mean at this Gaussian scale (working pixels; 0 = the
+  # images as they are): the shading of the tip light stays put while the tissue moves, and on
+  # weak texture it makes a far, parallax-free depth correlate best (see
+  # :func:`pipeline.dense.mvs.highpass`). ``min_texture`` then measures the texture alone.
+  # Measured with ``ncc_window_px`` 7 against 0 / 5 (``benchmarks/dense.md``): on the realistic
+  # real-airway phantom the accepted depths off by more than 20 % fall from 25 % to 7-13 % and
+  # the cloud's p90 from 21 mm to about 2 mm; sinus-seq35 keeps 55.7 % of each view (54.8 %) and
+  # 119k points (112k); the 20-frame test phantom median 0.041 mm (0.039), completeness 52 % (52 %).
+  ncc_highpass_px: 8.0
   # Widen the sparse-point inverse-depth range of each view by this fraction on each side.
   depth_margin: 0.3
   # Median filter of each depth map before the consistency check (0 = off, 3 or 5 pixels):

@@ -51,11 +51,21 @@ class DenseConfig:
     num_best_sources: int = 2
     """Costs averaged per pixel over this many best source views (occlusion robustness)."""
 
-    ncc_window_px: int = 5
+    ncc_window_px: int = 7
     """Side of the NCC window (odd, pixels of the working resolution)."""
 
     min_tri_angle_deg: float = 1.0
     """Source views seeing the shared sparse points under a smaller angle are not chosen."""
+
+    ncc_highpass_px: float = 8.0
+    """Match on images minus their local mean at this Gaussian scale (working pixels; 0 = the
+    images as they are): the shading of the tip light stays put while the tissue moves, and on
+    weak texture it makes a far, parallax-free depth correlate best (see
+    :func:`pipeline.dense.mvs.highpass`). ``min_texture`` then measures the texture alone.
+    Measured with ``ncc_window_px`` 7 against 0 / 5 (``benchmarks/dense.md``): on the realistic
+    real-airway phantom the accepted depths off by more than 20 % fall from 25 % to 7-13 % and
+    the cloud's p90 from 21 mm to about 2 mm; sinus-seq35 keeps 55.7 % of each view (54.8 %) and
+    119k points (112k); the 20-frame test phantom median 0.041 mm (0.039), completeness 52 % (52 %)."""
 
     depth_margin: float = 0.3
     """Widen the sparse-point inverse-depth range of each view by this fraction on each side."""

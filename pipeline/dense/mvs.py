@@ -56,6 +56,22 @@ def pixel_grid(h: int, w: int, device) -> torch.Tensor:
     return torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(h * w, device=device)])
 
 
+def highpass(gray: np.ndarray, valid: np.ndarray, sigma_px: float) -> np.ndarray:
+    """``gray`` minus its Gaussian-weighted local mean over the ``valid`` pixels (float32).
+
+    The endoscope's light moves with the camera, so the shading of the wall (dark towards the
+    lumen, bright near the tip) stays nearly where it is in the image while the tissue moves.
+    On weak texture a matching window then sees mostly that shading gradient, and a depth that
+    barely moves the window (far away, small parallax) correlates best. A symmetric low-pass
+    reproduces a linear gradient exactly, so subtracting it leaves the texture and not the
+    shading; the mean is taken over valid pixels only (no edge at the mask).
+    """
+    m = valid.astype(np.float32)
+    num = cv2.GaussianBlur(gray.astype(np.float32) * m, (0, 0), sigma_px)
+    den = cv2.GaussianBlur(m, (0, 0), sigma_px)
+    return np.where(valid, gray - num / np.maximum(den, 1e-6), 0.0).astype(np.float32)
+
+
 @dataclass
 class DepthMap:
     """Depth of one view at working resolution; 0 where invalid."""
@@ -75,10 +91,12 @@ class SweepLevel:
     box filter carries a NaN along the whole row.)
     """
 
-    def __init__(self, model: SparseModel, device: torch.device, scale: float = 1.0, window: int = 5):
+    def __init__(self, model: SparseModel, device: torch.device, scale: float = 1.0, window: int = 5,
+                 highpass_px: float = 0.0):
         self.model = model
         self.device = device
         self.window = window if window % 2 else window + 1
+        self.highpass_px = float(highpass_px) * scale  # the same image content at every level
         h0, w0 = model.views[0].shape
         self.h, self.w = max(8, int(round(h0 * scale))), max(8, int(round(w0 * scale)))
         sx, sy = self.w / w0, self.h / h0
@@ -107,6 +125,8 @@ class SweepLevel:
             g = cv2.resize(g, (self.w, self.h), interpolation=cv2.INTER_AREA)
             m = cv2.resize(m, (self.w, self.h), interpolation=cv2.INTER_AREA)
         valid = m > 0.999
+        if self.highpass_px > 0:
+            g = highpass(g, valid, self.highpass_px)
         pad = np.zeros((2, self.h + 2, self.w + 2), np.float32)
         pad[0, 1:-1, 1:-1] = np.where(valid, g, 0)
         pad[1, 1:-1, 1:-1] = valid
@@ -208,12 +228,13 @@ class PlaneSweep:
     """Coarse-to-fine plane sweep: fronto-parallel planes at a coarse level, then a per-pixel
     sweep around the upsampled answer at full working resolution."""
 
-    def __init__(self, model: SparseModel, device: torch.device, window: int = 5, num_best: int = 2, coarse_scale: float = 0.5):
+    def __init__(self, model: SparseModel, device: torch.device, window: int = 5, num_best: int = 2, coarse_scale: float = 0.5,
+                 highpass_px: float = 0.0):
         self.model = model
         self.device = device
         self.num_best = num_best
-        self.fine = SweepLevel(model, device, 1.0, window)
-        self.coarse = SweepLevel(model, device, coarse_scale, max(3, window)) if coarse_scale < 1 else self.fine
+        self.fine = SweepLevel(model, device, 1.0, window, highpass_px)
+        self.coarse = SweepLevel(model, device, coarse_scale, max(3, window), highpass_px) if coarse_scale < 1 else self.fine
         self.h, self.w = self.fine.h, self.fine.w
 
     def depth(

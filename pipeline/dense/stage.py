@@ -210,7 +210,8 @@ def torch_depth_and_fuse(cfg: DenseConfig, model_dir: Path, timings: dict, *, ou
     t0 = time.perf_counter()
     model, sources, neighbours = _views_and_sources(cfg, model_dir, frames_dir, images_dir, masks_dir)
     timings["load_s"] = time.perf_counter() - t0
-    sweep = PlaneSweep(model, device, window=cfg.ncc_window_px, num_best=cfg.num_best_sources, coarse_scale=cfg.coarse_scale)
+    sweep = PlaneSweep(model, device, window=cfg.ncc_window_px, num_best=cfg.num_best_sources, coarse_scale=cfg.coarse_scale,
+                       highpass_px=cfg.ncc_highpass_px)
     depths = DepthStore(Path(out_dir) / "depth_maps", [v.name for v in model.views], (sweep.h, sweep.w), device)
     t0 = time.perf_counter()
     with torch.inference_mode():

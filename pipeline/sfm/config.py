@@ -102,11 +102,15 @@ class SfmConfig:
     """Refine each tracked point by Lucas-Kanade with a window of this many pixels, started from
     the DIS flow (0 = DIS only)."""
 
-    flow_fill_masked_px: float = 0.0
+    flow_fill_masked_px: float = 3.0
     """Fill the pixels outside each frame's mask (the edge of the field of view, the holes of the
     specular highlights) with a smooth extension of the tissue before the optical flow, at this
     finest smoothing (px; 0 = off). Those edges stay put while the tissue moves and pull the
-    flow of weak texture towards zero."""
+    flow of weak texture towards zero. Measured against the truth of the realistic phantoms
+    (``scripts/bench_flow_truth.py``): flow steps off by more than 3 px 30 -> 5 % (procedural
+    airway), SfM camera centres 0.90 -> 0.34 mm (procedural airway), 0.68 -> 0.24 mm (nasal);
+    against the original authors' SfM of the real sinus clips 1.17 -> 1.19 % (seq381-part1)
+    and 0.76 -> 0.84 % (seq35) of the path."""
 
     min_fragment_frames: int = 5
     """Keep every model of at least this many registered keyframes as a fragment."""

@@ -179,3 +179,39 @@ def test_source_selection_equals_the_all_pairs_oracle_and_stays_linear_on_long_p
     same = np.mean([set(a) == set(b) for a, b in zip(fast, every)])
     assert same >= 0.95, same
     assert all(len(a) == 6 for a in fast)
+
+
+def test_highpass_removes_a_shading_ramp_and_keeps_the_texture():
+    from pipeline.dense.mvs import highpass
+
+    h, w = 60, 80
+    yy, xx = np.mgrid[:h, :w].astype(np.float32)
+    valid = np.hypot(xx - w / 2, yy - h / 2) < 28
+    ramp = 40 + 1.5 * xx + 0.8 * yy  # the tip light's shading, locally linear
+    tex = 6 * np.sin(xx * 1.3) * np.cos(yy * 1.1)  # fine texture (periods of ~5 px)
+    inner = np.hypot(xx - w / 2, yy - h / 2) < 12  # far from the mask edge (3 sigma of the blur)
+    out = highpass(ramp, valid, 4.0)
+    assert np.abs(out[inner]).max() < 1e-3 and (out[~valid] == 0).all()
+    kept = highpass(ramp + tex, valid, 4.0)
+    assert np.corrcoef(kept[inner], tex[inner])[0, 1] > 0.99
+
+
+def test_highpass_matching_ignores_shading_that_moves_with_the_camera(plane_scene):
+    """A weak texture under the same bright spot in every view (the tip light): the depths are
+    more exact on the high-passed images (measured median relative error 0.0074 -> 0.0035)."""
+    model, depths = plane_scene((0, 0, 0), (0.12, 0, 0), (-0.12, 0, 0), (0, 0.12, 0), (0, -0.1, 0.1))
+    h, w = depths[0].shape
+    yy, xx = np.mgrid[:h, :w]
+    shade = 60 * np.exp(-((xx - w / 2) ** 2 + (yy - h / 2) ** 2) / (2 * 25.0**2))
+    for v in model.views:
+        v._images = (((v.gray - 128) * 0.08 + 100 + shade).astype(np.float32), v.color, v.mask)
+
+    def median_rel(hp):
+        sw = PlaneSweep(model, CPU, window=7, num_best=2, highpass_px=hp)
+        with torch.inference_mode():
+            d = sw.depth(0, [1, 2, 3, 4], 1.0, 8.0, 32, 8, 2.0, 0.5, 1.0).depth.numpy()
+        ok = d > 0
+        assert ok.mean() > 0.9
+        return float(np.median(np.abs(d[ok] - depths[0][ok]) / depths[0][ok]))
+
+    assert median_rel(8.0) < 0.6 * median_rel(0.0)
