@@ -19,8 +19,9 @@ APPEARANCE_PRESETS: dict[str, dict] = {
     "textured": {},
     "realistic": {
         "texture": {
-            "blotch_strength": 0.35,
-            "detail_strength": 0.06,
+            "blotch_strength": 1.0,
+            "blotch_scale_mm": 8.0,
+            "detail_strength": 0.10,
             "speckle_strength": 0.0,
             "vessel_strength": 0.2,
             "vessel_sparsity": 0.6,
@@ -29,12 +30,12 @@ APPEARANCE_PRESETS: dict[str, dict] = {
         },
         "endoscope": {
             "specular": 0.1,
-            "wet_specular": 12.0,
+            "wet_specular": 10.0,
             "wet_shininess": 120.0,
             "motion_blur": 0.25,
             "optical_blur_px": 0.0,
-            "sharpen": 0.5,
-            "noise_sigma": 0.018,
+            "sharpen": 1.8,
+            "noise_sigma": 0.012,
             "video_crf": 17,
         },
     },
