@@ -96,7 +96,9 @@ def predicted_error_mm(points_mm: np.ndarray, normals: np.ndarray, deformation_m
 def deformation_estimate_mm(inliers_mm: np.ndarray, normals: np.ndarray, residuals_mm: np.ndarray, noise_mm: float,
                             cfg, *, max_points: int = 800, max_disc_points: int = 50_000) -> float:
     """RMS smooth deformation (mm) the predictor assumes for a pose: a one-sided upper bound of
-    what the residuals show, kept within [``assess_deformation_min_mm``, ``assess_deformation_mm`` / 2].
+    what the residuals show, kept within [``assess_deformation_min_mm``, ``assess_deformation_mm`` / 2]
+    unless the residuals' own estimate (the smooth energy they show over tr(M)) is larger, which
+    is then kept.
 
     Model: the deformation is a random field along the normals with a Gaussian covariance of
     correlation length L = ``assess_deformation_correlation_mm`` and RMS sigma; the pose absorbs
@@ -143,7 +145,8 @@ def deformation_estimate_mm(inliers_mm: np.ndarray, normals: np.ndarray, residua
     # the noise part has a spread of its own (~ sqrt(2 / independent discs) of it): two of
     # those are added, so that a residual at the noise on a view of few discs bounds nothing
     spread = np.sqrt(2.0 / max(1.0, len(P) / float(count.mean()))) * noise_part
-    energy = max(float(np.sum(smooth ** 2)) - noise_part, 0.0) + 2.0 * spread
+    shown = max(float(np.sum(smooth ** 2)) - noise_part, 0.0)  # the smooth energy the residuals show
+    energy = shown + 2.0 * spread
     Q = np.linalg.qr(information_jacobian(P[k], nrm[k]))[0]
     K = np.exp(-np.sum((P[k, None] - P[None, k]) ** 2, axis=2) / (2 * L * L))
     IPK = K - Q @ (Q.T @ K)
@@ -153,7 +156,10 @@ def deformation_estimate_mm(inliers_mm: np.ndarray, normals: np.ndarray, residua
         return hi
     dof = trM * trM / trM2
     sigma2 = energy / (trM2 / trM * chi2.ppf(1.0 - cfg.assess_deformation_confidence, dof))
-    return float(np.clip(np.sqrt(sigma2), lo, hi))
+    # the allowance caps the upper bound (a view of few patches bounds little), never what the
+    # residuals show outright: a cloud distorted beyond the allowance (a drifting SfM, biased
+    # depths) keeps its own estimate, else a pose it pulled along the weak direction would pass
+    return float(np.clip(np.sqrt(sigma2), lo, max(hi, np.sqrt(shown / trM))))
 
 
 def weakest_mode(vec: np.ndarray, axis_mm: np.ndarray | None = None) -> str:

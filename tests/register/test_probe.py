@@ -122,8 +122,10 @@ def test_deformation_estimate_follows_the_residuals():
 
     # residuals at the noise: the floor
     assert deformation_estimate_mm(X, N, noise, 0.1, cfg) == pytest.approx(lo)
-    # far above it: half the allowance
-    assert deformation_estimate_mm(X, N, noise + field(1.0), 0.1, cfg) == pytest.approx(hi)
+    # far above the allowance: what the residuals show, not the allowance (a cloud distorted
+    # beyond it must not be judged as if it were within it)
+    far = deformation_estimate_mm(X, N, noise + field(1.0), 0.1, cfg)
+    assert 0.8 <= far <= 1.2
     # in between: more smooth residual, more deformation, and the bound is above the field's RMS
     a, b = deformation_estimate_mm(X, N, noise + field(0.06), 0.1, cfg), deformation_estimate_mm(X, N, noise + field(0.1), 0.1, cfg)
     assert 0.06 <= a < b <= hi and b >= 0.1
