@@ -373,7 +373,7 @@ def _residual_failures(f: dict, cfg, *, with_cameras: bool) -> list[tuple[str, s
     # assess_max_rms_ratio x the expected RMS has its median at 0.674 x that
     max_median = 0.674 * cfg.assess_max_rms_ratio * f["expected_rms_mm"]
     if not (f["median_mm"] <= max_median):
-        out.append(("median", f"inlier median distance {f['median_mm']:.3g} mm > {max_median:.2g} mm (residuals spread "
+        out.append(("median", f"inlier median distance {f['median_mm']:.3g} mm > {max_median:.3g} mm (residuals spread "
                               f"evenly up to the inlier threshold, not like noise of {f['expected_rms_mm']:.2g} mm)"))
     if not (f["relative_rms"] <= cfg.max_relative_rms) and not with_cameras:
         # (the bare cloud's sanity check; with cameras the expected residual above is the test)
