@@ -9,7 +9,7 @@ track began gives the accumulated error by track age. Neither the tracks nor the
 the SfM, so this measures the flow alone.
 
     python scripts/bench_flow_truth.py --phantom runs/ph-realistic --phantom runs/ph-textured \\
-        --variants default fill3 --json benchmarks/flow_truth.json
+        --variants nofill default --json benchmarks/flow_truth.json
 
 Prints a table (median / p90 step error, share above 1 and 3 px, true and tracked motion,
 accumulated error at ages 4 and 8) with the ratio of each variant's p90 to the first variant's,
@@ -34,6 +34,7 @@ sys.path.insert(0, str(REPO))
 
 VARIANTS: dict[str, dict] = {
     "default": {},
+    "nofill": {"flow_fill_masked_px": 0.0},
     "fill3": {"flow_fill_masked_px": 3.0},
     "fill6": {"flow_fill_masked_px": 6.0},
     "medium": {"flow_preset": "medium"},
@@ -137,7 +138,7 @@ def flow_truth(phantom: Path, frames_dir: Path, overrides: dict) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--phantom", type=Path, action="append", required=True, help="a phantom folder (repeatable)")
-    ap.add_argument("--variants", nargs="+", default=["default", "fill3"], choices=list(VARIANTS))
+    ap.add_argument("--variants", nargs="+", default=["nofill", "default"], choices=list(VARIANTS))
     ap.add_argument("--work", type=Path, default=None, help="keep the keyframes here (default: a temp folder)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
