@@ -97,8 +97,7 @@ def fill_masked(gray: np.ndarray, mask: np.ndarray, sigma_px: float = 3.0, level
         sigma *= 2.0
     if not have.all():  # farther than the coarsest level reaches: the mean of the valid pixels
         fill[~have] = float(g.sum() / m.sum())
-    out = np.where(mask, gray, np.clip(np.round(fill), 0, 255).astype(gray.dtype))
-    return out
+    return np.where(mask, gray, np.clip(np.round(fill), 0, 255).astype(gray.dtype))
 
 
 def _sample(flow: np.ndarray, pts: np.ndarray) -> np.ndarray:
