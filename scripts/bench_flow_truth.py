@@ -60,22 +60,20 @@ def flow_truth(phantom: Path, frames_dir: Path, overrides: dict) -> dict:
     from pipeline.phantom import load_ground_truth
     from pipeline.sfm import SfmConfig
     from pipeline.sfm import flow as fl
+    from pipeline.sfm.stage import flow_track_options
 
     gt = load_ground_truth(phantom)
     intr = gt.intrinsics
     fx, fy, cx, cy = intr.fx, intr.fy, intr.cx, intr.cy
     h, w = gt.depth_mm.shape[1:]
+    if intr.model != "PINHOLE":  # the truth is lifted and projected on the phantom's own pinhole grid
+        raise SystemExit(f"{phantom}: camera model {intr.model}; this benchmark handles PINHOLE phantoms only")
     index = {n: i for i, n in enumerate(gt.names)}
     names = sorted(p.name for p in (frames_dir / "images").glob("*.png") if p.name in index)
     grays = [cv2.cvtColor(cv2.imread(str(frames_dir / "images" / n)), cv2.COLOR_BGR2GRAY) for n in names]
     masks = [cv2.imread(str(frames_dir / "masks" / n), cv2.IMREAD_GRAYSCALE) > 127 for n in names]
-    cfg = SfmConfig(**overrides)
     t0 = time.perf_counter()
-    tr = fl.track(grays, masks, grid_px=cfg.flow_grid_px, fb_max_px=cfg.flow_fb_max_px, min_eig=cfg.flow_min_eig,
-                  preset=cfg.flow_preset, finest_scale=None if cfg.flow_finest_scale < 0 else cfg.flow_finest_scale,
-                  refine_lk_px=cfg.flow_refine_lk_px, min_ncc=cfg.flow_min_ncc, min_agreeing=cfg.flow_min_agreeing,
-                  min_survival=cfg.flow_min_survival, overlap_fb_px=cfg.flow_overlap_fb_px,
-                  max_track_frames=cfg.flow_max_track_frames, fill_masked_px=cfg.flow_fill_masked_px)
+    tr = fl.track(grays, masks, **flow_track_options(SfmConfig(**overrides)))
     t_flow = time.perf_counter() - t0
     gi = [index[n] for n in names]
 

@@ -505,18 +505,21 @@ def _match_sift(cfg: SfmConfig, pycolmap, db_path: Path, work: Path, names: list
     return pairs
 
 
+def flow_track_options(cfg: SfmConfig) -> dict:
+    """Keyword arguments of :func:`pipeline.sfm.flow.track` for the stage's ``flow_*`` settings."""
+    return dict(grid_px=cfg.flow_grid_px, fb_max_px=cfg.flow_fb_max_px, min_eig=cfg.flow_min_eig,
+                preset=cfg.flow_preset, finest_scale=None if cfg.flow_finest_scale < 0 else cfg.flow_finest_scale,
+                refine_lk_px=cfg.flow_refine_lk_px, min_ncc=cfg.flow_min_ncc, min_agreeing=cfg.flow_min_agreeing,
+                min_survival=cfg.flow_min_survival, overlap_fb_px=cfg.flow_overlap_fb_px,
+                max_track_frames=cfg.flow_max_track_frames, fill_masked_px=cfg.flow_fill_masked_px)
+
+
 def _match_flow(cfg: SfmConfig, pycolmap, db_path: Path, frames_dir: Path, names: list[str], ids: list[int],
                 pairs: set[tuple[int, int]], use_sift: bool) -> dict:
     """Optical-flow tracks through the keyframes, added to the database (and ``pairs``); returns their statistics."""
     log.info("sfm: optical-flow tracks through %d keyframes", len(names))
     grays, masks = _read_gray_and_masks(frames_dir, names)
-    tracks = flow_tracks.track(grays, masks, grid_px=cfg.flow_grid_px, fb_max_px=cfg.flow_fb_max_px,
-                               min_eig=cfg.flow_min_eig, preset=cfg.flow_preset,
-                               finest_scale=None if cfg.flow_finest_scale < 0 else cfg.flow_finest_scale,
-                               refine_lk_px=cfg.flow_refine_lk_px, min_ncc=cfg.flow_min_ncc,
-                               min_agreeing=cfg.flow_min_agreeing,
-                               min_survival=cfg.flow_min_survival, overlap_fb_px=cfg.flow_overlap_fb_px,
-                               max_track_frames=cfg.flow_max_track_frames, fill_masked_px=cfg.flow_fill_masked_px)
+    tracks = flow_tracks.track(grays, masks, **flow_track_options(cfg))
     del grays, masks
     db = pycolmap.Database.open(db_path)
     try:
