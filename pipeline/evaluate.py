@@ -38,27 +38,54 @@ def _gt_index(name: str, frames_info: dict) -> int | None:
     return int(digits) if digits else None
 
 
-def camera_centres(run_dir: Path, gt) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """(SfM centres, true centres, names) of the registered keyframes that have ground truth."""
+def camera_frames(run_dir: Path, gt) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """(SfM ``R_world_from_camera`` (N, 3, 3), SfM centres (N, 3), true ``R_ct_from_camera``, true
+    centres, names) of the registered keyframes that have ground truth."""
     cams = read_json(run_dir / "sfm" / "cameras.json")
     frames_info = read_json(run_dir / "frames" / "frames.json")
     gt_names = [Path(n).stem for n in gt.names]
-    est, true, names = [], [], []
+    R_est, est, R_true, true, names = [], [], [], [], []
     for im in cams["images"]:
-        idx = None
         stem = Path(im["name"]).stem
-        if stem in gt_names:
-            idx = gt_names.index(stem)
-        else:
-            idx = _gt_index(im["name"], frames_info)
+        idx = gt_names.index(stem) if stem in gt_names else _gt_index(im["name"], frames_info)
         if idx is None or not 0 <= idx < len(gt.names):
             continue
+        R_est.append(np.asarray(im["cam_from_world"], float)[:3, :3].T)
         est.append(im["center"])
+        R_true.append(gt.T_ct_from_camera[idx][:3, :3])
         true.append(gt.T_ct_from_camera[idx][:3, 3])
         names.append(im["name"])
     if len(est) < 3:
         raise InputError(f"fewer than 3 keyframes of {run_dir} could be matched to the ground truth frames")
-    return np.asarray(est, float), np.asarray(true, float), names
+    return np.asarray(R_est), np.asarray(est, float), np.asarray(R_true), np.asarray(true, float), names
+
+
+def camera_centres(run_dir: Path, gt) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """(SfM centres, true centres, names) of the registered keyframes that have ground truth."""
+    _, est, _, true, names = camera_frames(run_dir, gt)
+    return est, true, names
+
+
+def frame_alignment(R_est: np.ndarray, C_est: np.ndarray, R_true: np.ndarray, C_true: np.ndarray,
+                    length_mm: float, iterations: int = 4) -> np.ndarray:
+    """The similarity (4x4, SfM -> truth) that best maps the SfM cameras onto the true ones,
+    orientations included.
+
+    Each camera adds its centre and the three points ``length_mm`` (true units) ahead of it along
+    its axes, and :func:`~pipeline.geometry.umeyama` fits all of them; the SfM points are placed
+    ``length_mm / s`` ahead, with ``s`` the fit's scale, iterated from the centre-only fit. The
+    centres alone leave the roll about a nearly straight camera path undetermined, so their fit
+    turns with the noise of the centres and misplaces a cloud seen from that path; with the
+    axes at the scene's depth the fit weighs a camera's orientation as much as the points it sees.
+    """
+    T = umeyama(C_est, C_true)
+    axes = np.eye(3)
+    for _ in range(max(1, iterations)):
+        s = float(np.cbrt(np.linalg.det(T[:3, :3])))
+        src = np.concatenate([C_est] + [C_est + (length_mm / s) * (R_est @ a) for a in axes])
+        dst = np.concatenate([C_true] + [C_true + length_mm * (R_true @ a) for a in axes])
+        T = umeyama(src, dst)
+    return T
 
 
 def run(*, run_dir: Path, ground_truth: Path, out_dir: Path) -> dict:
