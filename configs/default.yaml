@@ -355,6 +355,18 @@ sfm:
   # against the original authors' SfM of the real sinus clips 1.17 -> 1.19 % (seq381-part1)
   # and 0.76 -> 0.84 % (seq35) of the path.
   flow_fill_masked_px: 3.0
+  # Re-align each point of a flow track two or more steps old to the track's first keypoint by
+  # Lucas-Kanade with a window of this many px (0 = off): frame-to-frame flow adds up each step's
+  # error along a track, the first keypoint does not (see :mod:`pipeline.sfm.flow`). Measured at
+  # 11 px, one run each: realistic phantoms (real airway / demo anatomy / nasal / nasal patches)
+  # SfM camera centres 0.195 / 0.344 / 0.241 / 0.192 -> 0.143 / 0.332 / 0.147 / 0.215 mm; real
+  # clips against the authors' SfM: seq381-part1 64/64 in one model at 1.19 % of the path -> 59 in
+  # the largest (of 3 fragments) at 1.10 %, seq35 0.84 -> 0.87 %. Off by default: on real video
+  # it ends the tracks that hold the scope's turn together.
+  flow_anchor_lk_px: 0
+  # A tracked point that the re-alignment to its first keypoint moves further than this (px)
+  # ends its track (the track drifted, or the patch changed too much to say).
+  flow_anchor_max_shift_px: 1.5
   # Keep every model of at least this many registered keyframes as a fragment.
   min_fragment_frames: 5
   # Also match keyframes 2^k apart (COLMAP's default True). Off: a forward-moving scope

@@ -13,7 +13,12 @@ span many frames (per-pair keypoints would give two-view tracks, which do not he
    points consistent within ``overlap_fb_px``); survivors become keypoints of frame ``i+1`` with the same
    track id, at their sub-pixel position;
 3. grid cells of frame ``i+1`` left empty are seeded anew; a tracked point that falls into a cell
-   already taken by an older track is dropped (tracks converge where the view recedes).
+   already taken by an older track is dropped (tracks converge where the view recedes);
+4. with ``anchor_lk_px`` > 0, a point tracked for two or more steps is re-aligned to its patch in
+   the frame where its track began (Lucas-Kanade from that frame, started at the chained
+   position): chaining frame-to-frame flow adds up each step's error, the anchor does not (the
+   drift correction of template tracking). A point the anchor moves by more than
+   ``anchor_max_shift_px``, or cannot follow, ends its track.
 
 Two frames ``i < j`` with ``j - i <= window`` are matched by their common track ids. The
 matches are raw: geometric verification (pycolmap) decides which survive.
@@ -248,10 +253,41 @@ class _Births:
         self.next_id += n
         return ids
 
+    def born(self, ids: np.ndarray) -> np.ndarray:
+        """(N,) frame each track of ``ids`` was born in."""
+        return np.searchsorted(np.asarray(self.first_ids), ids, side="right") - 1
+
     def age(self, ids: np.ndarray, frame: int) -> np.ndarray:
         """(N,) frames since each track of ``ids`` was born, at frame ``frame``."""
-        born = np.searchsorted(np.asarray(self.first_ids), ids, side="right") - 1
-        return frame - born
+        return frame - self.born(ids)
+
+
+def _anchor_align(grays: list[np.ndarray], masks: list[np.ndarray], tracks: FlowTracks, births: _Births,
+                  ids: np.ndarray, q: np.ndarray, frame: int, window_px: int,
+                  max_shift_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """(re-aligned points (N, 2), kept (N,) bool) of the tracks ``ids`` at ``q`` in frame ``frame``.
+
+    The point of each track born two or more frames before ``frame`` is aligned by Lucas-Kanade
+    from the track's first keypoint (in ``tracks``, its birth frame) to ``frame``, started at ``q``;
+    younger tracks are kept as they are.
+    """
+    out, keep = q.copy(), np.ones(len(q), bool)
+    born = births.born(ids)
+    lk = dict(winSize=(window_px, window_px), maxLevel=0, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01))
+    for f in np.unique(born[born <= frame - 2]):
+        sel = np.nonzero(born == f)[0]
+        # a frame's track ids are ascending (survivors in id order, then the newly seeded)
+        p0 = tracks.keypoints[f][np.searchsorted(tracks.track_ids[f], ids[sel])]
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(grays[f], grays[frame], p0.reshape(-1, 1, 2).astype(np.float32),
+                                             q[sel].reshape(-1, 1, 2).astype(np.float32).copy(), **lk)
+        p1 = p1.reshape(-1, 2)
+        with np.errstate(invalid="ignore"):
+            good = (st.ravel() > 0) & (np.linalg.norm(p1 - q[sel], axis=1) <= max_shift_px)  # NaN: False
+        good[good] = _inside(masks[frame], p1[good])
+        out[sel[good]] = p1[good]
+        keep[sel[~good]] = False
+    return out, keep
 
 
 def _one_per_cell(q: np.ndarray, qid: np.ndarray, grid_px: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -288,6 +324,8 @@ def track(
     overlap_fb_px: float = 1.0,
     max_track_frames: int = 0,
     fill_masked_px: float = 0.0,
+    anchor_lk_px: int = 0,
+    anchor_max_shift_px: float = 1.5,
 ) -> FlowTracks:
     """Track grid corners through consecutive frames (see the module docstring).
 
@@ -309,6 +347,9 @@ def track(
             window of this many pixels (started from the DIS flow), both ways.
         fill_masked_px: when > 0, the pixels outside each mask are filled (:func:`fill_masked`,
             this finest smoothing in px) before the flow, the seeding and the patch checks.
+        anchor_lk_px: when > 0, re-align each point of a track two or more steps old to the
+            track's first keypoint (Lucas-Kanade window of this many px; see the module docstring).
+        anchor_max_shift_px: a point the re-alignment moves further than this (px) ends its track.
     """
     if len(grays) != len(masks):
         raise ValueError("one mask per frame")
@@ -334,6 +375,11 @@ def track(
         out.fb_error_px.append(fb_error_px)
         if max_track_frames > 0:  # end a track after max_track_frames frames (flow drift adds up)
             ok &= births.age(ids, i + 1) < max_track_frames
+        if anchor_lk_px > 0 and ok.any():
+            idx = np.nonzero(ok)[0]
+            q[idx], kept = _anchor_align(grays, masks, out, births, ids[idx], q[idx], i + 1, anchor_lk_px,
+                                         anchor_max_shift_px)
+            ok[idx[~kept]] = False
         q, qid, cells = _one_per_cell(q[ok], ids[ok], grid_px, w)
         new = _seed_free_cells(b, masks[i + 1], cells, grid_px, min_eig)
         pts, ids = np.concatenate([q, new]).astype(np.float32), np.concatenate([qid, births.issue(len(new))])

@@ -175,3 +175,40 @@ def test_filling_the_masked_pixels_unpins_the_flow_at_a_static_edge():
     plain, filled = near_edge_p90(0.0), near_edge_p90(3.0)
     # measured: 3.2 px plain, 0.38 px filled
     assert filled < 0.6 and filled < 0.3 * plain
+
+
+def _noisy_faint_sequence(n: int, noise: float, w: int = 240, h: int = 160):
+    """Frames of :func:`_sequence` at a third of its contrast, with fresh sensor noise per frame."""
+    base = 60 + (_texture(2 * h, 2 * w, 3).astype(np.float32) - 60) / 3
+    off = np.array([[1, 0, w / 2], [0, 1, h / 2], [0, 0, 1.0]])
+    rng = np.random.default_rng(0)
+    frames, Hs = [], []
+    for k in range(n):
+        H = _homography(k, w, h)
+        f = cv2.warpPerspective(base, off @ np.linalg.inv(H), (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        frames.append(np.clip(f + rng.normal(0, noise, f.shape), 0, 255).astype(np.uint8))
+        Hs.append(H)
+    return frames, Hs
+
+
+def test_anchoring_to_the_first_keypoint_stops_the_drift_of_chained_flow():
+    """Chained frame-to-frame flow adds up each step's error; re-aligning to the track's first
+    keypoint does not (faint texture, per-frame noise: where real tissue is)."""
+    frames, Hs = _noisy_faint_sequence(12, noise=2.0)
+    h, w = frames[0].shape
+    yy, xx = np.mgrid[:h, :w]
+    masks = [np.hypot(xx - w / 2, yy - h / 2) < 0.45 * w for _ in frames]
+
+    def error_at(j, **kw):
+        tr = track(frames, masks, grid_px=8, fb_max_px=1.0, preset="ultrafast", finest_scale=0, **kw)
+        m = tr.matches(0, j)
+        p0 = tr.keypoints[0][m[:, 0]].astype(np.float64)
+        pj = tr.keypoints[j][m[:, 1]].astype(np.float64)
+        truth = cv2.perspectiveTransform(p0.reshape(-1, 1, 2), Hs[j] @ np.linalg.inv(Hs[0])).reshape(-1, 2)
+        return len(m), float(np.median(np.linalg.norm(pj - truth, axis=1)))
+
+    n_chained, e_chained = error_at(10)
+    n_anchored, e_anchored = error_at(10, anchor_lk_px=11)
+    assert e_chained > 0.9  # the premise: ten chained steps drift by about a pixel
+    assert e_anchored < 0.6 * e_chained and e_anchored < 0.7
+    assert n_anchored > 0.7 * n_chained  # the anchor ends few tracks here
