@@ -160,6 +160,8 @@ def main() -> int:
                    help="peak smooth deformation of the views (mm; 0.3 = the issue's views, 0 = none)")
     p.add_argument("--peer-views", type=int, default=None,
                    help="run the (slow) peers on the first N views of each target only (default: all)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="registration config override (repeatable), e.g. lumen_min_camera_fraction=0.75")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
 
@@ -171,7 +173,10 @@ def main() -> int:
     from pipeline.register.search import Prior
     from tests.fixtures.endoscope_views import PD01_AIR_SIDE, PHANTOM_AIR_SIDE, ViewMaker, registration_errors_mm
 
-    cfg = RegisterConfig(threads=args.threads)
+    from pipeline.config import load_config
+
+    cfg = load_config(None, [f"register.threads={args.threads}"]
+                      + [o if o.startswith("register.") else f"register.{o}" for o in args.set]).register
     results, all_rows = {}, []
     try:  # the code measured is the checkout's at the start (it may move on during a long run)
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
@@ -256,7 +261,7 @@ def main() -> int:
             if b:
                 calib[f"{m} {lo:.2f}-{min(hi, 1):.2f}"] = {"n": len(b), "within_0.5mm": float(np.mean([x["err_mm"] <= OK_MM for x in b]))}
     out = {"bench": "register_views", "commit": commit, "python": platform.python_version(), "numpy": np.__version__,
-           "open3d": o3d.__version__, "threads": args.threads, "views_per_target": args.views, "seed": args.seed, "deform_mm": args.deform_mm,
+           "open3d": o3d.__version__, "threads": args.threads, "views_per_target": args.views, "seed": args.seed, "overrides": args.set, "deform_mm": args.deform_mm,
            "peer_views": args.peer_views, "load_average": list(__import__("os").getloadavg()),
            "teaser": "not run: cmeel-teaser-plusplus has no wheel for this platform and its source build downloads googletest from GitHub, which this machine cannot reach",
            "results": results, "confidence_calibration": calib}
