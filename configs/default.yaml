@@ -678,6 +678,12 @@ register:
   prior_verify: 100
   # With a prior: distinct starts refined by ICP (``search_starts`` without one).
   prior_starts: 6
+  # With a prior: further distinct starts that the search keeps and that are refined only when
+  # the verdict on the best of the first ``prior_starts`` fails on the fit itself (residuals,
+  # free space, margin, convergence; not on observability alone); the best of all is then
+  # judged. A prior's search runs once (the second, finer search needs the whole lumen), so its
+  # misses come from a true basin ranked below the first starts (0 = off).
+  prior_retry_starts: 6
   # Prior (``--init`` / ``--landmarks``): largest position error of the prior (CT mm).
   init_tolerance_mm: 15.0
   # Prior: largest rotation error of the prior (degrees).
@@ -733,8 +739,11 @@ register:
   # when at least this fraction of the camera centres lie in the CT lumen, their fit score scaled
   # by the fraction. The verdict requires every camera in the lumen whatever this says. Below 1,
   # a camera path that leaves an incomplete CT surface through a missing patch does not put the
-  # true pose out of the competition.
-  lumen_min_camera_fraction: 1.0
+  # true pose out of the competition. Measured against 1 on 100 endoscope views per target
+  # (``benchmarks/register.md``): nasal patches automatic 21 -> 23 of 28 observable within
+  # 0.5 mm, with a prior 27 -> 28; the real airway and the closed nasal phantom unchanged; false
+  # successes 0 either way.
+  lumen_min_camera_fraction: 0.75
   # Inliers tested for visibility (evenly spread).
   assess_visibility_points: 1500
   # An alternative pose farther than this (RMS over the cloud, CT mm) is distinct: its fit

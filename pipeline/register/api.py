@@ -461,6 +461,16 @@ def _register_with_cameras(P, C, target, vertices, faces, cfg: RegisterConfig, *
     memo: dict = {}
     T, v, fit = _judge(P, C, P_ref, refined, target, space, cfg, noise, threads=threads, rng=rng, timings=timings, memo=memo)
     candidates = res.evaluated
+    if prior is not None and v.failures and any(k not in _OBSERVABILITY_CHECKS for k, _ in v.failures) \
+            and len(res.hypotheses) > cfg.prior_starts:
+        # the prior's search keeps more starts than it refines: the true basin may rank below them
+        t2 = {}
+        extra = _refine_starts([h.T_ct_from_cloud for h in res.hypotheses[cfg.prior_starts:]], P_ref, target, space, C, cfg,
+                               noise, threads=threads, timings=t2)
+        both = refined + extra
+        both = [both[k] for k in rank_by_common_band([f for f, _ in both])]
+        T, v, fit = _judge(P, C, P_ref, both, target, space, cfg, noise, threads=threads, rng=rng, timings=t2, memo=memo)
+        timings.update({f"retry_{k}": x for k, x in t2.items()})
     if cfg.search_retry and prior is None and v.failures and (
             cfg.search_retry_on_weak or any(k not in _OBSERVABILITY_CHECKS for k, _ in v.failures)):
         # the fit fails on its residuals, free space, margin or convergence (or, in a narrow
@@ -500,9 +510,18 @@ def _search_and_refine(P, C, P_ref, target, space, cfg: RegisterConfig, noise: f
     res = camera_search(P, C, target, space, cfg, prior=prior, threads=threads, seed=seed)
     timings["search"] = time.perf_counter() - t0
     timings.update({f"search_{k}": v for k, v in res.timings.items()})
-    starts = [h.T_ct_from_cloud for h in res.hypotheses]
+    # with a prior the search keeps further starts for a retry (``prior_retry_starts``)
+    hyps = res.hypotheses if prior is None else res.hypotheses[:cfg.prior_starts]
+    starts = [h.T_ct_from_cloud for h in hyps]
     if not starts:  # no hypothesis put the cameras in the lumen: the bare search still gives a pose
         starts = [h.T_ct_from_cloud for h in bare_search(P, target, cfg, prior=prior, threads=threads, seed=seed).hypotheses]
+    refined = _refine_starts(starts, P_ref, target, space, C, cfg, noise, threads=threads, timings=timings)
+    return res, [refined[k] for k in rank_by_common_band([f for f, _ in refined])]
+
+
+def _refine_starts(starts: list, P_ref, target, space, C, cfg: RegisterConfig, noise: float, *, threads,
+                   timings: dict) -> list:
+    """[(fit terms, ICP result)] of each start refined a little, in the order of ``starts``."""
     t0 = time.perf_counter()
     refined = []
     for T in starts:
@@ -513,8 +532,8 @@ def _search_and_refine(P, C, P_ref, target, space, cfg: RegisterConfig, noise: f
         opts.scale_bounds = (s0 / cfg.refine_scale_range, s0 * cfg.refine_scale_range)
         out = run_icp(P_ref, target, T, opts)
         refined.append((fit_terms(P_ref, out.T, target, cfg, noise, space=space, cameras=C, threads=threads, observability=False), out))
-    timings["refine"] = time.perf_counter() - t0
-    return res, [refined[k] for k in rank_by_common_band([f for f, _ in refined])]
+    timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
+    return refined
 
 
 def _judge(P, C, P_ref, refined: list, target, space, cfg: RegisterConfig, noise: float, *, threads, rng,

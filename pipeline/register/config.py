@@ -147,6 +147,13 @@ class RegisterConfig:
     prior_starts: int = 6
     """With a prior: distinct starts refined by ICP (``search_starts`` without one)."""
 
+    prior_retry_starts: int = 6
+    """With a prior: further distinct starts that the search keeps and that are refined only when
+    the verdict on the best of the first ``prior_starts`` fails on the fit itself (residuals,
+    free space, margin, convergence; not on observability alone); the best of all is then
+    judged. A prior's search runs once (the second, finer search needs the whole lumen), so its
+    misses come from a true basin ranked below the first starts (0 = off)."""
+
     init_tolerance_mm: float = 15.0
     """Prior (``--init`` / ``--landmarks``): largest position error of the prior (CT mm)."""
 
@@ -221,12 +228,15 @@ class RegisterConfig:
     """With camera centres: a result where fewer inliers are visible from a camera (no CT wall in
     between) fails."""
 
-    lumen_min_camera_fraction: float = 1.0
+    lumen_min_camera_fraction: float = 0.75
     """Poses compete (the search's verification, the ranking of the refined starts, the margin)
     when at least this fraction of the camera centres lie in the CT lumen, their fit score scaled
     by the fraction. The verdict requires every camera in the lumen whatever this says. Below 1,
     a camera path that leaves an incomplete CT surface through a missing patch does not put the
-    true pose out of the competition."""
+    true pose out of the competition. Measured against 1 on 100 endoscope views per target
+    (``benchmarks/register.md``): nasal patches automatic 21 -> 23 of 28 observable within
+    0.5 mm, with a prior 27 -> 28; the real airway and the closed nasal phantom unchanged; false
+    successes 0 either way."""
 
     assess_visibility_points: int = 1500
     """Inliers tested for visibility (evenly spread)."""

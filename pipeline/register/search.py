@@ -171,8 +171,8 @@ def camera_search(points: np.ndarray, cameras: np.ndarray, target, space: FreeSp
         debug: when a dict, receives the batched-ICP poses and scores (diagnostics, tests).
 
     Returns:
-        :class:`SearchResult` with up to ``cfg.search_starts`` (``cfg.prior_starts`` with a prior)
-        distinct hypotheses.
+        :class:`SearchResult` with up to ``cfg.search_starts`` (``cfg.prior_starts`` +
+        ``cfg.prior_retry_starts`` with a prior) distinct hypotheses.
     """
     rng = np.random.default_rng(seed)
     timings: dict[str, float] = {}
@@ -194,7 +194,8 @@ def camera_search(points: np.ndarray, cameras: np.ndarray, target, space: FreeSp
 
     t0 = time.perf_counter()
     Xh, Rh, med, score2 = _climb(table, space, rays, sup, table.positions[best_key[:, 0]], R[best_key[:, 1]], log_s, cfg, rng)
-    n_verify, n_starts = (cfg.search_verify, cfg.search_starts) if prior is None else (cfg.prior_verify, cfg.prior_starts)
+    n_verify, n_starts = ((cfg.search_verify, cfg.search_starts) if prior is None
+                          else (cfg.prior_verify, cfg.prior_starts + cfg.prior_retry_starts))
     order = np.argsort(-score2)[:n_verify]
     order = order[np.isfinite(score2[order])]
     Ts = _similarity(Xh[order], np.exp(med[order]), Rh[order], rays.c0)

@@ -392,6 +392,42 @@ def test_second_search_recovers_a_pose_the_first_missed(airway):
     assert reg.success and err <= 0.5 and err_cam <= 0.5, (err, err_cam, reg.failure_reason)
 
 
+def test_prior_retry_refines_the_starts_ranked_below_a_wrong_best(airway, monkeypatch):
+    """The prior's search ranks a wrong pose first (planted in place of its last start: the truth
+    shrunk to 0.4x, which fails the fit); refined alone it ends flagged and far off. With
+    ``prior_retry_starts`` the search keeps further starts, and because that verdict fails on the
+    fit (not on observability alone) they are refined too: the truth's basin among them wins."""
+    import pipeline.register.api as api
+    from pipeline.register.search import Hypothesis, Prior, SearchResult
+
+    V, F, target, space, maker = airway
+    v = _observable_view(maker, 2, min_eig=0.03)
+    T = v.T_ct_from_cloud
+    c = sv.apply(T, v.cameras_cloud.mean(axis=0)[None])[0]
+    shrink = np.diag([0.4, 0.4, 0.4, 1.0])
+    shrink[:3, 3] = 0.6 * c
+    T_wrong = shrink @ T  # 0.4x about the true camera centroid
+    real_search = api.camera_search
+
+    def wrong_first(*args, **kw):  # as many starts as the settings ask for, the wrong one first
+        res = real_search(*args, **kw)
+        return SearchResult([Hypothesis(T_wrong, 1.0)] + res.hypotheses[:-1], res.evaluated, res.timings)
+
+    monkeypatch.setattr(api, "camera_search", wrong_first)
+    prior = Prior(T, 15.0, 30.0, 2.0)
+    regs = {}
+    for retry in (0, 3):
+        cfg = RegisterConfig(threads=2, prior_starts=1, prior_retry_starts=retry)
+        regs[retry] = register_points(v.points, target.tree, V, F, cfg, target=target, cameras=v.cameras_cloud,
+                                      space=space, prior=prior)
+    no_retry, retry = regs[0], regs[3]
+    assert registration_errors_mm(no_retry.T_ct_from_cloud, v)[0] > 5.0 and not no_retry.success
+    assert "retry_refine" not in no_retry.timings
+    err, err_cam = registration_errors_mm(retry.T_ct_from_cloud, v)
+    assert "retry_refine" in retry.timings
+    assert retry.success and err <= 0.5 and err_cam <= 0.5, (err, err_cam, retry.failure_reason)
+
+
 def test_unobservable_view_is_flagged():
     from pipeline.spatial.meshes import bent_tube
 
