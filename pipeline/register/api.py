@@ -459,18 +459,20 @@ def _register_with_cameras(P, C, target, vertices, faces, cfg: RegisterConfig, *
     res, refined = _search_and_refine(P, C, P_ref, target, space, cfg, noise, prior=prior, threads=threads,
                                       seed=cfg.seed, timings=timings)
     memo: dict = {}
+    retry_starts = [h.T_ct_from_cloud for h in res.hypotheses[cfg.prior_starts:]] if prior is not None else []
+    t2: dict[str, float] = {}
+    if retry_starts and not refined[0][0]["cameras_in_lumen"]:
+        # the best refined start already fails free space: refine the kept further starts before
+        # the (costly) verdict, which would fail on it
+        refined = _with_more_starts(refined, retry_starts, P_ref, target, space, C, cfg, noise, threads=threads, timings=t2)
+        retry_starts = []
     T, v, fit = _judge(P, C, P_ref, refined, target, space, cfg, noise, threads=threads, rng=rng, timings=timings, memo=memo)
     candidates = res.evaluated
-    if prior is not None and v.failures and any(k not in _OBSERVABILITY_CHECKS for k, _ in v.failures) \
-            and len(res.hypotheses) > cfg.prior_starts:
+    if retry_starts and v.failures and any(k not in _OBSERVABILITY_CHECKS for k, _ in v.failures):
         # the prior's search keeps more starts than it refines: the true basin may rank below them
-        t2 = {}
-        extra = _refine_starts([h.T_ct_from_cloud for h in res.hypotheses[cfg.prior_starts:]], P_ref, target, space, C, cfg,
-                               noise, threads=threads, timings=t2)
-        both = refined + extra
-        both = [both[k] for k in rank_by_common_band([f for f, _ in both])]
+        both = _with_more_starts(refined, retry_starts, P_ref, target, space, C, cfg, noise, threads=threads, timings=t2)
         T, v, fit = _judge(P, C, P_ref, both, target, space, cfg, noise, threads=threads, rng=rng, timings=t2, memo=memo)
-        timings.update({f"retry_{k}": x for k, x in t2.items()})
+    timings.update({f"retry_{k}": x for k, x in t2.items()})
     if cfg.search_retry and prior is None and v.failures and (
             cfg.search_retry_on_weak or any(k not in _OBSERVABILITY_CHECKS for k, _ in v.failures)):
         # the fit fails on its residuals, free space, margin or convergence (or, in a narrow
@@ -517,6 +519,13 @@ def _search_and_refine(P, C, P_ref, target, space, cfg: RegisterConfig, noise: f
         starts = [h.T_ct_from_cloud for h in bare_search(P, target, cfg, prior=prior, threads=threads, seed=seed).hypotheses]
     refined = _refine_starts(starts, P_ref, target, space, C, cfg, noise, threads=threads, timings=timings)
     return res, [refined[k] for k in rank_by_common_band([f for f, _ in refined])]
+
+
+def _with_more_starts(refined: list, starts: list, P_ref, target, space, C, cfg: RegisterConfig, noise: float, *,
+                      threads, timings: dict) -> list:
+    """``refined`` and the ``starts`` refined too, best first on a common residual band."""
+    both = refined + _refine_starts(starts, P_ref, target, space, C, cfg, noise, threads=threads, timings=timings)
+    return [both[k] for k in rank_by_common_band([f for f, _ in both])]
 
 
 def _refine_starts(starts: list, P_ref, target, space, C, cfg: RegisterConfig, noise: float, *, threads,

@@ -290,7 +290,7 @@ def test_a_camera_beyond_a_missing_patch_scales_the_fit_only_when_allowed():
     assert not space.blocked(inside[-1], beyond, 0.0).any()
     cams = np.vstack([inside, beyond])
     T, noise = np.eye(4), 0.05
-    strict = RegisterConfig()
+    strict = RegisterConfig(lumen_min_camera_fraction=1.0)
     f3 = fit_terms(P, T, target, strict, noise, space=space, cameras=inside)
     f4 = fit_terms(P, T, target, strict, noise, space=space, cameras=cams)
     assert f3["cameras_in_lumen"] and f3["fit_score"] > 0.5
