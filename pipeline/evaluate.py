@@ -66,6 +66,12 @@ def camera_centres(run_dir: Path, gt) -> tuple[np.ndarray, np.ndarray, list[str]
     return est, true, names
 
 
+def median_true_depth_mm(gt) -> float:
+    """Median true depth (mm) over every valid pixel of the phantom: the scene length of
+    :func:`frame_alignment`."""
+    return float(np.median(gt.depth_mm[gt.valid & (gt.depth_mm > 0)]))
+
+
 def frame_alignment(R_est: np.ndarray, C_est: np.ndarray, R_true: np.ndarray, C_true: np.ndarray,
                     length_mm: float, iterations: int = 4) -> np.ndarray:
     """The similarity (4x4, SfM -> truth) that best maps the SfM cameras onto the true ones,

@@ -49,12 +49,12 @@ def true_pose_model(run_dir: Path, gt, out_sfm: Path) -> tuple[np.ndarray, float
     """
     import pycolmap
 
-    from pipeline.evaluate import camera_frames, frame_alignment
+    from pipeline.evaluate import camera_frames, frame_alignment, median_true_depth_mm
     from pipeline.geometry import apply
     from pipeline.io_utils import read_json, write_json
 
     R_est, est, R_true, true, _ = camera_frames(run_dir, gt)
-    T_ct_from_sfm = frame_alignment(R_est, est, R_true, true, float(np.median(gt.depth_mm[gt.valid & (gt.depth_mm > 0)])))
+    T_ct_from_sfm = frame_alignment(R_est, est, R_true, true, median_true_depth_mm(gt))
     rms = float(np.sqrt(np.mean(np.sum((apply(T_ct_from_sfm, est) - true) ** 2, 1))))
     s = float(np.cbrt(np.linalg.det(T_ct_from_sfm[:3, :3])))
     R, t = T_ct_from_sfm[:3, :3] / s, T_ct_from_sfm[:3, 3]

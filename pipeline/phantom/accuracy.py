@@ -32,7 +32,7 @@ def run_accuracy(run_dir: str | Path, phantom_dir: str | Path) -> dict:
     """The figures above for the run folder ``run_dir`` made from the phantom ``phantom_dir``."""
     from pipeline._o3d import o3d
     from pipeline.dense.evaluate import cloud_accuracy, seen_surface_points
-    from pipeline.evaluate import camera_frames, frame_alignment
+    from pipeline.evaluate import camera_frames, frame_alignment, median_true_depth_mm
     from pipeline.phantom import load_ground_truth
 
     run_dir, phantom_dir = Path(run_dir), Path(phantom_dir)
@@ -48,7 +48,7 @@ def run_accuracy(run_dir: str | Path, phantom_dir: str | Path) -> dict:
     out["keyframes"] = int(cams.get("total", len(gt.names)))
     R_est, est, R_true, true, _ = camera_frames(run_dir, gt)
     T_best = umeyama(est, true)
-    T_frames = frame_alignment(R_est, est, R_true, true, float(np.median(gt.depth_mm[gt.valid & (gt.depth_mm > 0)])))
+    T_frames = frame_alignment(R_est, est, R_true, true, median_true_depth_mm(gt))
     out["centre_rms_sfm_mm"] = _centre_rms(T_best, est, true)
     out["centre_rms_sfm_frames_mm"] = _centre_rms(T_frames, est, true)
     out["rotation_sfm_deg"] = _rotation_error_deg(T_best, R_est, R_true)
