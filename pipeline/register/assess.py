@@ -279,18 +279,34 @@ def compared_score(f: dict, f_ref: dict) -> float:
     return fit_score_at(f, f_ref["threshold_mm"] * f["scale"] / max(f_ref["scale"], 1e-300))
 
 
-def rank_by_common_band(fits: list[dict], rounds: int = 3) -> np.ndarray:
+def band_scores(fits: list[dict]) -> np.ndarray:
+    """(n, n) ``S[i, j]``: pose i's fit score on pose j's band (:func:`compared_score`)."""
+    return np.array([[compared_score(fi, fj) for fj in fits] for fi in fits]).reshape(len(fits), len(fits))
+
+
+def rank_by_common_band(fits: list[dict]) -> np.ndarray:
     """Order (best first) of the poses whose :func:`fit_terms` are ``fits``, all scored on the
-    band of the best (:func:`compared_score`); the best is found again on its own band until it
-    stays (a fixed point within ``rounds``)."""
-    best = int(np.argmax([f["fit_score"] for f in fits]))
-    for _ in range(rounds):
-        scores = np.array([compared_score(f, fits[best]) for f in fits])
-        new = int(np.argmax(scores))
-        if new == best:
-            break
-        best = new
-    return np.argsort(-scores, kind="stable")
+    band of the best (:func:`compared_score`).
+
+    The best is a pose that is best on its own band (a fixed point: no pose scores higher on
+    its threshold). Two poses of different scales can each be one: a cloud shrunk to a fifth
+    fits a wrong wall better on its own, loose band than the true pose does there, while on the
+    true pose's band it fits badly. Among such poses the best is the one that wins the pairwise
+    comparisons on both bands together (the sum of the two scores of each pose), where the
+    tighter band's verdict weighs in rather than whichever pose was tried first."""
+    S = band_scores(fits)
+    own = np.diag(S)
+    fixed = [b for b in range(len(fits)) if own[b] > 0 and own[b] >= S[:, b].max()]
+    if not fixed:
+        return np.argsort(-own, kind="stable")
+    # pair[i, j] > 0: over both of their bands pose i fits better than pose j
+    F = np.array(fixed)
+    pair = (own[F][:, None] + S[np.ix_(F, F)]) - (S[np.ix_(F, F)].T + own[F][None, :])
+    wins = (pair > 0).sum(axis=1)
+    top = np.flatnonzero(wins == wins.max())
+    best = int(F[top[np.argmax(pair[top].sum(axis=1))]])
+    order = np.argsort(-S[:, best], kind="stable")
+    return np.concatenate([[best], order[order != best]])
 
 
 def _observability_terms(X_mm: np.ndarray, normals: np.ndarray, closest_mm: np.ndarray, noise_mm: float, cfg) -> dict:

@@ -12,7 +12,7 @@ import pytest
 from pipeline.errors import InputError
 from pipeline.register import solvers as sv
 from pipeline.register.api import register_points
-from pipeline.register.assess import assess_pose, cloud_noise, compared_score, fit_terms
+from pipeline.register.assess import assess_pose, cloud_noise, compared_score, fit_score_at, fit_terms, rank_by_common_band
 from pipeline.register.config import RegisterConfig
 from pipeline.register.freespace import FreeSpace, cube_directions, cube_index
 from pipeline.register.matching import Target
@@ -277,6 +277,43 @@ def test_fit_scores_of_different_scales_compare_on_one_band():
     assert f_tiny["fit_score"] == 0.0 and f_tiny["size_ratio"] < cfg.assess_min_size_ratio
     a = assess_pose(P, np.diag([0.02, 0.02, 0.02, 1.0]), target, cfg)
     assert not a.success and "a cloud this small fits any wall" in a.failure_reason
+
+
+def _band_fit(dist_mm: np.ndarray, scale: float, threshold_mm: float) -> dict:
+    f = dict(dist=dist_mm, threshold_mm=threshold_mm, scale=scale, visible_fraction=1.0, lumen_factor=1.0, big_enough=True)
+    f["fit_score"] = fit_score_at(f, threshold_mm)
+    return f
+
+
+def test_ranking_picks_the_pose_that_wins_on_both_bands_whatever_the_order():
+    """Two poses that are each best on their own band (the nasal patches' view 24 of the
+    benchmark): the true one (scale 6.7, 13 % outliers beyond its 0.95 mm band) and a cloud
+    shrunk to a fifth that fits a wrong wall on its loose band with the outliers inside it.
+    The shrunk pose has the higher own score, yet on the true pose's band (0.21 mm at its
+    scale) it fits badly; the true pose fits nearly as well on the shrunk one's band. The
+    true pose ranks first in every input order, its near-copies next."""
+    rng = np.random.default_rng(0)
+    n = 4000
+    inl = rng.random(n) < 0.87
+    d_true = np.where(inl, np.abs(rng.normal(scale=0.17, size=n)), rng.uniform(2.0, 10.0, n))
+    d_small = np.abs(rng.normal(scale=0.28, size=n))
+    f_true = _band_fit(d_true, 6.7, 0.95)
+    f_copy = _band_fit(d_true * 1.01, 6.69, 0.95)
+    f_small = _band_fit(d_small, 1.5, 0.90)
+    f_bad = _band_fit(np.abs(rng.normal(scale=0.6, size=n)), 3.0, 0.92)
+    assert f_small["fit_score"] > f_true["fit_score"]  # the old fixed point started from it and stayed
+    assert compared_score(f_true, f_small) < f_small["fit_score"]  # ... since it is best on its own band
+    fits = [f_small, f_bad, f_true, f_copy]
+    names = ["small", "bad", "true", "copy"]
+    for perm in ([0, 1, 2, 3], [2, 0, 3, 1], [3, 2, 1, 0], [1, 3, 0, 2]):
+        order = rank_by_common_band([fits[k] for k in perm])
+        ranked = [names[perm[k]] for k in order]
+        assert ranked[:2] == ["true", "copy"], ranked
+    # a single pose best on its own band is ranked first as before
+    assert rank_by_common_band([f_bad, f_true])[0] == 1
+    # no pose with a positive score: the order of the own scores (all 0, input order kept)
+    zero = [_band_fit(np.full(10, 5.0), 1.0, 0.9) for _ in range(3)]
+    assert list(rank_by_common_band(zero)) == [0, 1, 2]
 
 
 def test_a_camera_beyond_a_missing_patch_scales_the_fit_only_when_allowed():
