@@ -69,6 +69,8 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "flow-track6": ("flow tracks end after 6 keyframes", {"flow_max_track_frames": 6}),
     "flow-anchor11": ("flow points re-aligned to their track's first keypoint (Lucas-Kanade, 11 px)",
                       {"flow_anchor_lk_px": 11}),
+    "flow-anchor11-renew": ("anchored flow, a point the anchor cannot follow anchored anew instead of ending its track",
+                            {"flow_anchor_lk_px": 11, "flow_anchor_renew": True}),
 }
 
 

@@ -126,6 +126,17 @@ class SfmConfig:
     """A tracked point that the re-alignment to its first keypoint moves further than this (px)
     ends its track (the track drifted, or the patch changed too much to say)."""
 
+    flow_anchor_renew: bool = False
+    """With ``flow_anchor_lk_px``: a point the re-alignment moves further than
+    ``flow_anchor_max_shift_px`` (or loses) keeps its chained flow position and its track, and is
+    anchored anew in that frame, instead of ending the track (the scope turns, the first patch
+    no longer looks like the tissue, yet the track is what holds the model together). Measured
+    at 11 px, one run each: realistic phantoms (real airway / demo anatomy / nasal / nasal
+    patches) SfM camera centres 0.195 / 0.344 / 0.241 / 0.192 (default) -> 0.219 / 0.359 / 0.160 /
+    0.123 mm; seq381-part1 64/64 in one model at 1.19 -> 1.15 % of the path, seq35 0.84 ->
+    0.80 %. Off by default: mixed on the phantoms, within a few hundredths of a percent on
+    the real clips."""
+
     min_fragment_frames: int = 5
     """Keep every model of at least this many registered keyframes as a fragment."""
 

@@ -264,15 +264,19 @@ class _Births:
 
 def _anchor_align(grays: list[np.ndarray], masks: list[np.ndarray], tracks: FlowTracks, births: _Births,
                   ids: np.ndarray, q: np.ndarray, frame: int, window_px: int,
-                  max_shift_px: float) -> tuple[np.ndarray, np.ndarray]:
+                  max_shift_px: float, reanchor: dict[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(re-aligned points (N, 2), kept (N,) bool) of the tracks ``ids`` at ``q`` in frame ``frame``.
 
-    The point of each track born two or more frames before ``frame`` is aligned by Lucas-Kanade
-    from the track's first keypoint (in ``tracks``, its birth frame) to ``frame``, started at ``q``;
-    younger tracks are kept as they are.
+    The point of each track anchored two or more frames before ``frame`` is aligned by
+    Lucas-Kanade from its anchor (in ``tracks``: its first keypoint, in its birth frame) to
+    ``frame``, started at ``q``; younger tracks are kept as they are. With ``reanchor`` (track id
+    -> anchor frame, updated here), a point the alignment cannot follow keeps its chained
+    position and is anchored anew in ``frame`` instead of ending its track.
     """
     out, keep = q.copy(), np.ones(len(q), bool)
     born = births.born(ids)
+    if reanchor:
+        born = np.array([reanchor.get(int(t), int(b)) for t, b in zip(ids, born)], np.int64)
     lk = dict(winSize=(window_px, window_px), maxLevel=0, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
               criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01))
     for f in np.unique(born[born <= frame - 2]):
@@ -286,7 +290,10 @@ def _anchor_align(grays: list[np.ndarray], masks: list[np.ndarray], tracks: Flow
             good = (st.ravel() > 0) & (np.linalg.norm(p1 - q[sel], axis=1) <= max_shift_px)  # NaN: False
         good[good] = _inside(masks[frame], p1[good])
         out[sel[good]] = p1[good]
-        keep[sel[~good]] = False
+        if reanchor is None:
+            keep[sel[~good]] = False
+        else:
+            reanchor.update((int(t), frame) for t in ids[sel[~good]])
     return out, keep
 
 
@@ -326,6 +333,7 @@ def track(
     fill_masked_px: float = 0.0,
     anchor_lk_px: int = 0,
     anchor_max_shift_px: float = 1.5,
+    anchor_renew: bool = False,
 ) -> FlowTracks:
     """Track grid corners through consecutive frames (see the module docstring).
 
@@ -350,6 +358,8 @@ def track(
         anchor_lk_px: when > 0, re-align each point of a track two or more steps old to the
             track's first keypoint (Lucas-Kanade window of this many px; see the module docstring).
         anchor_max_shift_px: a point the re-alignment moves further than this (px) ends its track.
+        anchor_renew: such a point (or one the alignment loses) keeps its chained position and its
+            track, anchored anew in this frame.
     """
     if len(grays) != len(masks):
         raise ValueError("one mask per frame")
@@ -361,6 +371,7 @@ def track(
         grays = [fill_masked(g, m, fill_masked_px) for g, m in zip(grays, masks)]
     w = grays[0].shape[1]
     births = _Births()
+    renewed: dict[int, int] | None = {} if anchor_renew else None
     pts, _ = grid_corners(np.ascontiguousarray(grays[0]), masks[0], grid_px, min_eig)
     ids = births.issue(len(pts))
     out.keypoints.append(pts)
@@ -378,7 +389,7 @@ def track(
         if anchor_lk_px > 0 and ok.any():
             idx = np.nonzero(ok)[0]
             q[idx], kept = _anchor_align(grays, masks, out, births, ids[idx], q[idx], i + 1, anchor_lk_px,
-                                         anchor_max_shift_px)
+                                         anchor_max_shift_px, renewed)
             ok[idx[~kept]] = False
         q, qid, cells = _one_per_cell(q[ok], ids[ok], grid_px, w)
         new = _seed_free_cells(b, masks[i + 1], cells, grid_px, min_eig)

@@ -212,3 +212,29 @@ def test_anchoring_to_the_first_keypoint_stops_the_drift_of_chained_flow():
     assert e_chained > 0.9  # the premise: ten chained steps drift by about a pixel
     assert e_anchored < 0.6 * e_chained and e_anchored < 0.7
     assert n_anchored > 0.7 * n_chained  # the anchor ends few tracks here
+
+
+def test_a_point_the_anchor_cannot_follow_is_anchored_anew_with_renew():
+    """``anchor_renew``: a point the anchor cannot follow keeps its chained position and its
+    track (anchored anew there) instead of ending it. On faint, noisy texture it keeps every
+    track chained flow keeps and still bounds the drift; with a shift limit no alignment can
+    meet (0.05 px) anchoring ends every long track, and renewing gives back chained flow."""
+    frames, Hs = _noisy_faint_sequence(12, noise=2.0)
+    h, w = frames[0].shape
+    yy, xx = np.mgrid[:h, :w]
+    masks = [np.hypot(xx - w / 2, yy - h / 2) < 0.45 * w for _ in frames]
+
+    def at(j, **kw):
+        tr = track(frames, masks, grid_px=8, fb_max_px=1.0, preset="ultrafast", finest_scale=0, **kw)
+        m = tr.matches(0, j)
+        p0 = tr.keypoints[0][m[:, 0]].astype(np.float64)
+        pj = tr.keypoints[j][m[:, 1]].astype(np.float64)
+        truth = cv2.perspectiveTransform(p0.reshape(-1, 1, 2), Hs[j] @ np.linalg.inv(Hs[0])).reshape(-1, 2)
+        return len(m), float(np.median(np.linalg.norm(pj - truth, axis=1))) if len(m) else np.inf
+
+    n_chained, e_chained = at(10)
+    n_renewed, e_renewed = at(10, anchor_lk_px=11, anchor_renew=True)
+    # measured: chained 109 tracks at 1.25 px, anchored 101 at 0.49 px, renewed 109 at 0.52 px
+    assert n_renewed >= n_chained and e_renewed < 0.6 * e_chained
+    assert at(10, anchor_lk_px=11, anchor_max_shift_px=0.05)[0] == 0
+    assert at(10, anchor_lk_px=11, anchor_max_shift_px=0.05, anchor_renew=True) == (n_chained, e_chained)
