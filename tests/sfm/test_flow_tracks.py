@@ -191,34 +191,9 @@ def _noisy_faint_sequence(n: int, noise: float, w: int = 240, h: int = 160):
     return frames, Hs
 
 
-def test_anchoring_to_the_first_keypoint_stops_the_drift_of_chained_flow():
-    """Chained frame-to-frame flow adds up each step's error; re-aligning to the track's first
-    keypoint does not (faint texture, per-frame noise: where real tissue is)."""
-    frames, Hs = _noisy_faint_sequence(12, noise=2.0)
-    h, w = frames[0].shape
-    yy, xx = np.mgrid[:h, :w]
-    masks = [np.hypot(xx - w / 2, yy - h / 2) < 0.45 * w for _ in frames]
-
-    def error_at(j, **kw):
-        tr = track(frames, masks, grid_px=8, fb_max_px=1.0, preset="ultrafast", finest_scale=0, **kw)
-        m = tr.matches(0, j)
-        p0 = tr.keypoints[0][m[:, 0]].astype(np.float64)
-        pj = tr.keypoints[j][m[:, 1]].astype(np.float64)
-        truth = cv2.perspectiveTransform(p0.reshape(-1, 1, 2), Hs[j] @ np.linalg.inv(Hs[0])).reshape(-1, 2)
-        return len(m), float(np.median(np.linalg.norm(pj - truth, axis=1)))
-
-    n_chained, e_chained = error_at(10)
-    n_anchored, e_anchored = error_at(10, anchor_lk_px=11)
-    assert e_chained > 0.9  # the premise: ten chained steps drift by about a pixel
-    assert e_anchored < 0.6 * e_chained and e_anchored < 0.7
-    assert n_anchored > 0.7 * n_chained  # the anchor ends few tracks here
-
-
-def test_a_point_the_anchor_cannot_follow_is_anchored_anew_with_renew():
-    """``anchor_renew``: a point the anchor cannot follow keeps its chained position and its
-    track (anchored anew there) instead of ending it. On faint, noisy texture it keeps every
-    track chained flow keeps and still bounds the drift; with a shift limit no alignment can
-    meet (0.05 px) anchoring ends every long track, and renewing gives back chained flow."""
+def _faint_drift():
+    """``at(j, **track options)`` -> (tracks from frame 0 still alive in frame j, their median
+    error there in px against the true homography) on :func:`_noisy_faint_sequence` frames."""
     frames, Hs = _noisy_faint_sequence(12, noise=2.0)
     h, w = frames[0].shape
     yy, xx = np.mgrid[:h, :w]
@@ -232,6 +207,26 @@ def test_a_point_the_anchor_cannot_follow_is_anchored_anew_with_renew():
         truth = cv2.perspectiveTransform(p0.reshape(-1, 1, 2), Hs[j] @ np.linalg.inv(Hs[0])).reshape(-1, 2)
         return len(m), float(np.median(np.linalg.norm(pj - truth, axis=1))) if len(m) else np.inf
 
+    return at
+
+
+def test_anchoring_to_the_first_keypoint_stops_the_drift_of_chained_flow():
+    """Chained frame-to-frame flow adds up each step's error; re-aligning to the track's first
+    keypoint does not (faint texture, per-frame noise: where real tissue is)."""
+    error_at = _faint_drift()
+    n_chained, e_chained = error_at(10)
+    n_anchored, e_anchored = error_at(10, anchor_lk_px=11)
+    assert e_chained > 0.9  # the premise: ten chained steps drift by about a pixel
+    assert e_anchored < 0.6 * e_chained and e_anchored < 0.7
+    assert n_anchored > 0.7 * n_chained  # the anchor ends few tracks here
+
+
+def test_a_point_the_anchor_cannot_follow_is_anchored_anew_with_renew():
+    """``anchor_renew``: a point the anchor cannot follow keeps its chained position and its
+    track (anchored anew there) instead of ending it. On faint, noisy texture it keeps every
+    track chained flow keeps and still bounds the drift; with a shift limit no alignment can
+    meet (0.05 px) anchoring ends every long track, and renewing gives back chained flow."""
+    at = _faint_drift()
     n_chained, e_chained = at(10)
     n_renewed, e_renewed = at(10, anchor_lk_px=11, anchor_renew=True)
     # measured: chained 109 tracks at 1.25 px, anchored 101 at 0.49 px, renewed 109 at 0.52 px
