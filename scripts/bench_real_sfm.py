@@ -69,6 +69,9 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "flow-track6": ("flow tracks end after 6 keyframes", {"flow_max_track_frames": 6}),
     "flow-anchor11": ("flow points re-aligned to their track's first keypoint (Lucas-Kanade, 11 px)",
                       {"flow_anchor_lk_px": 11}),
+    "flow-eig2": ("flow seeded only where the structure tensor's smaller eigenvalue is >= 2e-4 (default 1e-4): "
+                  "the faintest points carry the flow's noise bias", {"flow_min_eig": 2e-4}),
+    "flow-eig3": ("flow seeded only where the smaller eigenvalue is >= 3e-4", {"flow_min_eig": 3e-4}),
     "flow-anchor11-renew": ("anchored flow, a point the anchor cannot follow anchored anew instead of ending its track",
                             {"flow_anchor_lk_px": 11, "flow_anchor_renew": True}),
 }
