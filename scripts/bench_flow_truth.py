@@ -11,8 +11,9 @@ the SfM, so this measures the flow alone.
     python scripts/bench_flow_truth.py --phantom runs/ph-realistic --phantom runs/ph-textured \\
         --variants nofill default --json benchmarks/flow_truth.json
 
-Prints a table (median / p90 step error, share above 1 and 3 px, true and tracked motion,
-accumulated error at ages 4 and 8) with the ratio of each variant's p90 to the first variant's,
+Prints a table (median / p90 step error, share above 1 and 3 px, true and tracked motion, the
+mean signed error along the true motion of the steps off by less than 3 px (< 0: the flow falls
+short), accumulated error at ages 4 and 8) with the ratio of each variant's p90 to the first variant's,
 and one JSON line.
 """
 
@@ -38,7 +39,9 @@ VARIANTS: dict[str, dict] = {
     "fill3": {"flow_fill_masked_px": 3.0},
     "fill6": {"flow_fill_masked_px": 6.0},
     "medium": {"flow_preset": "medium"},
-    "lk11": {"flow_refine_lk_px": 11},
+    "lk11": {"flow_refine_lk_px": 11, "flow_refine_gain": False},
+    "dis": {"flow_refine_lk_px": 0},
+    "lk15": {"flow_refine_lk_px": 15, "flow_refine_gain": False},
 }
 
 
@@ -93,7 +96,7 @@ def flow_truth(phantom: Path, frames_dir: Path, overrides: dict) -> dict:
         Xc = X @ T[:3, :3].T + T[:3, 3]
         return np.stack([fx * Xc[:, 0] / Xc[:, 2] + cx, fy * Xc[:, 1] / Xc[:, 2] + cy], 1)
 
-    step, true_motion, flow_motion = [], [], []
+    step, true_motion, flow_motion, along = [], [], [], []
     birth: dict[int, tuple[int, np.ndarray]] = {}
     by_age: dict[int, list[float]] = {}
     for k in range(len(names)):
@@ -112,9 +115,13 @@ def flow_truth(phantom: Path, frames_dir: Path, overrides: dict) -> dict:
             q = project(k + 1, X)
             step.append(np.linalg.norm(q - pb, axis=1)[ok])
             true_motion.append(np.linalg.norm(q - pa, axis=1)[ok])
+            # signed error along the true motion: < 0 where the flow falls short
+            along.append((np.einsum("ij,ij->i", pb - q, q - pa) / np.maximum(np.linalg.norm(q - pa, axis=1), 1e-9))[ok])
             flow_motion.append(np.linalg.norm(pb - pa, axis=1)[ok])
     e = np.concatenate(step) if step else np.zeros(0)
     tm, fm = (np.concatenate(true_motion), np.concatenate(flow_motion)) if step else (np.zeros(0), np.zeros(0))
+    al = np.concatenate(along) if step else np.zeros(0)
+    al = al[e < 3]  # the bias of the bulk, not of the blunders
 
     def age(n: int) -> float | None:
         v = by_age.get(n)
@@ -129,6 +136,7 @@ def flow_truth(phantom: Path, frames_dir: Path, overrides: dict) -> dict:
         "step_above_3px": float(np.mean(e > 3)) if len(e) else None,
         "true_motion_median_px": float(np.median(tm)) if len(tm) else None,
         "flow_motion_median_px": float(np.median(fm)) if len(fm) else None,
+        "along_motion_mean_px": float(np.mean(al)) if len(al) else None,
         "age4_median_px": age(4), "age8_median_px": age(8), "flow_s": t_flow,
     }
 
@@ -148,7 +156,7 @@ def main() -> int:
             r = {"phantom": str(ph), "variant": v, "overrides": VARIANTS[v], **flow_truth(ph, frames_dir, VARIANTS[v])}
             rows.append(r)
     print(f"{'phantom':28s} {'variant':8s} {'kp/fr':>6s} {'track':>5s} {'med px':>7s} {'p90 px':>7s} {'>1px':>5s} {'>3px':>5s} "
-          f"{'true':>5s} {'flow':>5s} {'age4':>5s} {'age8':>5s} {'p90 ratio':>9s}")
+          f"{'true':>5s} {'flow':>5s} {'along':>6s} {'age4':>5s} {'age8':>5s} {'p90 ratio':>9s}")
 
     def f(x, fmt):
         return format(x, fmt) if x is not None else "-"
@@ -158,7 +166,7 @@ def main() -> int:
         ratio = r["step_p90_px"] / first["step_p90_px"] if r["step_p90_px"] and first["step_p90_px"] else None
         print(f"{Path(r['phantom']).name[:28]:28s} {r['variant']:8s} {r['keypoints_per_frame']:6.0f} {r['mean_track_length']:5.2f} "
               f"{f(r['step_median_px'], '7.3f')} {f(r['step_p90_px'], '7.3f')} {f(r['step_above_1px'], '5.2f')} "
-              f"{f(r['step_above_3px'], '5.2f')} {f(r['true_motion_median_px'], '5.2f')} {f(r['flow_motion_median_px'], '5.2f')} "
+              f"{f(r['step_above_3px'], '5.2f')} {f(r['true_motion_median_px'], '5.2f')} {f(r['flow_motion_median_px'], '5.2f')} {f(r['along_motion_mean_px'], '+6.3f')} "
               f"{f(r['age4_median_px'], '5.2f')} {f(r['age8_median_px'], '5.2f')} {f(ratio, '9.2f')}")
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()

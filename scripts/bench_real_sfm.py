@@ -60,7 +60,10 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "fb-0.5": ("flow forward-backward limit 0.5 px", {"flow_fb_max_px": 0.5}),
     "fb-0.3": ("flow forward-backward limit 0.3 px", {"flow_fb_max_px": 0.3}),
     "final-2px": ("final BA keeping observations up to 2 px", {"final_max_error_px": 2.0}),
-    "flow-lk11": ("flow end points refined by Lucas-Kanade (11 px window)", {"flow_refine_lk_px": 11}),
+    "flow-lk11": ("flow end points refined by OpenCV's Lucas-Kanade (11 px window)",
+                  {"flow_refine_lk_px": 11, "flow_refine_gain": False}),
+    "flow-dis": ("flow end points as DIS puts them, not refined (the default before the gain-compensated refinement)",
+                 {"flow_refine_lk_px": 0}),
     "refine-intrinsics": ("focal length and principal point refined in bundle adjustment", {"refine_intrinsics": True}),
     "tri-2deg": ("smallest triangulation angle 2 deg (was 1)", {"min_tri_angle_deg": 2.0}),
     "flow-fill3": ("flow on frames whose masked pixels are filled smoothly (no static edge at the field of view or "
@@ -74,6 +77,8 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "flow-eig3": ("flow seeded only where the smaller eigenvalue is >= 3e-4", {"flow_min_eig": 3e-4}),
     "flow-anchor11-renew": ("anchored flow, a point the anchor cannot follow anchored anew instead of ending its track",
                             {"flow_anchor_lk_px": 11, "flow_anchor_renew": True}),
+    "flow-gain15": ("flow end points refined with a gain and offset per 15 px window on smoothed frames (the tip light "
+                    "brightens the wall it nears)", {"flow_refine_lk_px": 15, "flow_refine_gain": True}),
 }
 
 

@@ -98,9 +98,22 @@ class SfmConfig:
     flow_finest_scale: int = 0
     """Finest pyramid level of DIS (0 = full resolution, 1 = half; -1 = the preset's)."""
 
-    flow_refine_lk_px: int = 0
-    """Refine each tracked point by Lucas-Kanade with a window of this many pixels, started from
-    the DIS flow (0 = DIS only)."""
+    flow_refine_lk_px: int = 15
+    """Refine each tracked point in a window of this many pixels, started from the DIS flow, both
+    ways (0 = DIS only); the model is ``flow_refine_gain``'s."""
+
+    flow_refine_gain: bool = True
+    """The refinement of ``flow_refine_lk_px`` also fits a gain and offset of each window
+    (:func:`pipeline.sfm.flow.gain_lk`) on frames smoothed by ``flow_refine_blur_px``; off:
+    OpenCV's pyramidal Lucas-Kanade. The tip light moves with the scope and brightens the wall
+    it nears: plain Lucas-Kanade, and DIS alone, read that as motion and shorten the flow of
+    forward motion on faint texture. Measured on 11 realistic phantoms (4 anatomies, 1-3 seeds;
+    ``docs/sfm.md``): dense median and completeness better on every one; against the authors'
+    SfM of the real clips sinus-seq381-part1 1.19 -> 1.17 %, sinus-seq35 0.84 -> 0.64 % of the
+    path."""
+
+    flow_refine_blur_px: float = 1.5
+    """Gaussian smoothing (px) of the frames for ``flow_refine_gain`` (sensor noise)."""
 
     flow_fill_masked_px: float = 3.0
     """Fill the pixels outside each frame's mask (the edge of the field of view, the holes of the

@@ -180,30 +180,124 @@ def grid_corners(gray: np.ndarray, mask: np.ndarray, grid_px: int, min_eig: floa
     return pts, _cells(pts, grid_px, w)
 
 
-def _flow_engines(preset: str, finest_scale: int | None, refine_lk_px: int) -> tuple[cv2.DISOpticalFlow, dict | None]:
-    """(DIS flow object, Lucas-Kanade settings or None when ``refine_lk_px`` is 0) of :func:`track`."""
+@dataclass(frozen=True)
+class GainLK:
+    """Settings of :func:`gain_lk`, the end-point refinement that allows for a change of brightness."""
+
+    window_px: int = 15
+    blur_px: float = 1.5
+    iterations: int = 20
+
+
+def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``img`` (float32) sampled bilinearly at the (N, K) positions ``x``, ``y``."""
+    return cv2.remap(img, x.astype(np.float32, copy=False), y.astype(np.float32, copy=False), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+
+
+def gain_lk(a: np.ndarray, b: np.ndarray, pts: np.ndarray, start: np.ndarray,
+            settings: GainLK = GainLK()) -> tuple[np.ndarray, np.ndarray]:
+    """(refined end points (N, 2), converged (N,) bool) of ``pts`` of ``a`` moved to ``b``.
+
+    Gauss-Newton on the window around each point, started at ``start``, of
+    ``sum_x w(x) (b(q + x) - alpha a(p + x) - beta)^2`` over the end point ``q`` and a gain
+    ``alpha`` and offset ``beta`` of the window. The tip light moves with the scope: as it nears
+    the wall, a patch brightens by more than the auto-exposure takes back, and the shading
+    field is fixed to the image, not to the tissue. Plain Lucas-Kanade reads that change of
+    brightness as motion towards where the frame was darker; on faint texture (real mucosa)
+    it shortens the flow of forward motion measurably (``docs/sfm.md``). Both frames are
+    smoothed by ``blur_px`` first (sensor noise), the window is Gaussian-weighted.
+    """
+    n = len(pts)
+    if n == 0:
+        return start.astype(np.float32).reshape(-1, 2), np.zeros(0, bool)
+    fa, fb = a.astype(np.float32), b.astype(np.float32)
+    if settings.blur_px > 0:
+        fa = cv2.GaussianBlur(fa, (0, 0), settings.blur_px)
+        fb = cv2.GaussianBlur(fb, (0, 0), settings.blur_px)
+    gx = cv2.Sobel(fb, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
+    gy = cv2.Sobel(fb, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
+    r = settings.window_px // 2
+    d = np.arange(-r, r + 1, dtype=np.float32)
+    dx, dy = (m.ravel()[None] for m in np.meshgrid(d, d))
+    wgt = np.exp(-(dx**2 + dy**2) / (2.0 * max(r / 2.0, 0.5) ** 2))  # (1, K)
+    out = np.asarray(start, np.float64).reshape(-1, 2).copy()
+    ok = np.ones(n, bool)
+    p = np.asarray(pts, np.float64).reshape(-1, 2)
+    for s in range(0, n, 4096):  # remap maps must stay < 32767 wide
+        sl = slice(s, min(s + 4096, n))
+        tmpl = _bilinear(fa, p[sl, :1] + dx, p[sl, 1:] + dy)
+        # the template's own normal-equation entries do not change over the iterations
+        tw = tmpl * wgt
+        t_tt, t_t1, t_11 = (tw * tmpl).sum(1), tw.sum(1), np.full(len(tmpl), wgt.sum())
+        q = out[sl]
+        gain, offset = np.ones(len(q)), np.zeros(len(q))
+        active = np.ones(len(q), bool)
+        for _ in range(settings.iterations):
+            i = np.nonzero(active)[0]
+            if not len(i):
+                break
+            # sampled in float32 (sums of a window's 225 products lose nothing that matters)
+            x, y = (q[i, :1] + dx).astype(np.float32), (q[i, 1:] + dy).astype(np.float32)
+            res = _bilinear(fb, x, y) - (gain[i, None] * tmpl[i] + offset[i, None]).astype(np.float32)
+            # normal equations of the columns (b_x, b_y, -template, -1), weighted by the window
+            bx, by = _bilinear(gx, x, y), _bilinear(gy, x, y)
+            wx, wy, rw = bx * wgt, by * wgt, res * wgt
+            H = np.empty((len(i), 4, 4))
+            H[:, 0, 0], H[:, 1, 1] = (wx * bx).sum(1), (wy * by).sum(1)
+            H[:, 0, 1] = H[:, 1, 0] = (wx * by).sum(1)
+            H[:, 0, 2] = H[:, 2, 0] = -(wx * tmpl[i]).sum(1)
+            H[:, 1, 2] = H[:, 2, 1] = -(wy * tmpl[i]).sum(1)
+            H[:, 0, 3] = H[:, 3, 0] = -wx.sum(1)
+            H[:, 1, 3] = H[:, 3, 1] = -wy.sum(1)
+            H[:, 2, 2], H[:, 3, 3] = t_tt[i], t_11[i]
+            H[:, 2, 3] = H[:, 3, 2] = t_t1[i]
+            H += 1e-9 * np.eye(4)
+            g = np.stack([(rw * bx).sum(1), (rw * by).sum(1), -(rw * tmpl[i]).sum(1), -rw.sum(1)], 1)
+            with np.errstate(all="ignore"):
+                step = -np.linalg.solve(H, g[..., None])[..., 0]
+            q[i] += step[:, :2]
+            gain[i] += step[:, 2]
+            offset[i] += step[:, 3]
+            active[i] = np.linalg.norm(step[:, :2], axis=1) > 0.01  # OpenCV's Lucas-Kanade stops there too
+        ok[sl] = np.all(np.isfinite(q), 1) & (np.linalg.norm(q - np.asarray(start, np.float64).reshape(-1, 2)[sl], axis=1) < 2.0 * r)
+        out[sl] = q
+    return out.astype(np.float32), ok
+
+
+def _flow_engines(preset: str, finest_scale: int | None, refine_lk_px: int,
+                  refine_gain: bool = False, refine_blur_px: float = 1.5) -> tuple[cv2.DISOpticalFlow, dict | GainLK | None]:
+    """(DIS flow object, end-point refinement: Lucas-Kanade settings, :class:`GainLK`, or None
+    when ``refine_lk_px`` is 0) of :func:`track`."""
     dis = dis_flow(preset)
     if finest_scale is not None:
         dis.setFinestScale(int(finest_scale))
-    lk = dict(winSize=(refine_lk_px, refine_lk_px), maxLevel=1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01)) if refine_lk_px > 0 else None
-    return dis, lk
+    if refine_lk_px <= 0:
+        return dis, None
+    if refine_gain:
+        return dis, GainLK(window_px=int(refine_lk_px), blur_px=float(refine_blur_px))
+    return dis, dict(winSize=(refine_lk_px, refine_lk_px), maxLevel=1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                     criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01))
 
 
 def _flow_pair(dis: cv2.DISOpticalFlow, a: np.ndarray, b: np.ndarray, pts: np.ndarray,
-               lk: dict | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               lk: dict | GainLK | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points ``pts`` of frame ``a`` moved into frame ``b``: (end points (N, 2), forward-backward
-    error (N,) px, Lucas-Kanade status (N,) bool).
+    error (N,) px, refinement status (N,) bool).
 
-    DIS flow both ways; with ``lk`` (the :func:`cv2.calcOpticalFlowPyrLK` settings) each end point is
-    refined by Lucas-Kanade started from the DIS flow, forwards and back.
+    DIS flow both ways; with ``lk`` (the :func:`cv2.calcOpticalFlowPyrLK` settings, or a
+    :class:`GainLK`) each end point is refined, started from the DIS flow, forwards and back.
     """
     fwd = dis.calc(a, b, None)
     bwd = dis.calc(b, a, None)
     q = pts + _sample(fwd, pts)
     back = q + _sample(bwd, q)
     st = np.ones(len(pts), bool)
-    if lk is not None and len(pts) and len(q):
+    if isinstance(lk, GainLK) and len(pts):
+        q, st1 = gain_lk(a, b, pts, q, lk)
+        back, st2 = gain_lk(b, a, q, q + _sample(bwd, q), lk)
+        st = st1 & st2
+    elif lk is not None and len(pts) and len(q):
         q, st1, _ = cv2.calcOpticalFlowPyrLK(a, b, pts.reshape(-1, 1, 2), q.reshape(-1, 1, 2).astype(np.float32), **lk)
         back = q + _sample(bwd, q.reshape(-1, 2)).reshape(-1, 1, 2)
         back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, q, back.astype(np.float32), **lk)
@@ -334,6 +428,8 @@ def track(
     anchor_lk_px: int = 0,
     anchor_max_shift_px: float = 1.5,
     anchor_renew: bool = False,
+    refine_gain: bool = False,
+    refine_blur_px: float = 1.5,
 ) -> FlowTracks:
     """Track grid corners through consecutive frames (see the module docstring).
 
@@ -353,6 +449,9 @@ def track(
         finest_scale: DIS finest pyramid level (0 = full resolution; None = the preset's).
         refine_lk_px: when > 0, refine each flow end point by pyramidal Lucas-Kanade with a
             window of this many pixels (started from the DIS flow), both ways.
+        refine_gain: the refinement is :func:`gain_lk` (a gain and offset per window, frames
+            smoothed by ``refine_blur_px``) instead of OpenCV's pyramidal Lucas-Kanade.
+        refine_blur_px: Gaussian smoothing (px) of the frames for ``refine_gain``.
         fill_masked_px: when > 0, the pixels outside each mask are filled (:func:`fill_masked`,
             this finest smoothing in px) before the flow, the seeding and the patch checks.
         anchor_lk_px: when > 0, re-align each point of a track two or more steps old to the
@@ -363,7 +462,7 @@ def track(
     """
     if len(grays) != len(masks):
         raise ValueError("one mask per frame")
-    dis, lk = _flow_engines(preset, finest_scale, refine_lk_px)
+    dis, lk = _flow_engines(preset, finest_scale, refine_lk_px, refine_gain, refine_blur_px)
     out = FlowTracks()
     if not grays:
         return out

@@ -513,7 +513,8 @@ def flow_track_options(cfg: SfmConfig) -> dict:
                 min_survival=cfg.flow_min_survival, overlap_fb_px=cfg.flow_overlap_fb_px,
                 max_track_frames=cfg.flow_max_track_frames, fill_masked_px=cfg.flow_fill_masked_px,
                 anchor_lk_px=cfg.flow_anchor_lk_px, anchor_max_shift_px=cfg.flow_anchor_max_shift_px,
-                anchor_renew=cfg.flow_anchor_renew)
+                anchor_renew=cfg.flow_anchor_renew, refine_gain=cfg.flow_refine_gain,
+                refine_blur_px=cfg.flow_refine_blur_px)
 
 
 def _match_flow(cfg: SfmConfig, pycolmap, db_path: Path, frames_dir: Path, names: list[str], ids: list[int],

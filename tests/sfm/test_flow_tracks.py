@@ -233,3 +233,69 @@ def test_a_point_the_anchor_cannot_follow_is_anchored_anew_with_renew():
     assert n_renewed >= n_chained and e_renewed < 0.6 * e_chained
     assert at(10, anchor_lk_px=11, anchor_max_shift_px=0.05)[0] == 0
     assert at(10, anchor_lk_px=11, anchor_max_shift_px=0.05, anchor_renew=True) == (n_chained, e_chained)
+
+
+def _lit_pair(d_px: tuple[float, float], w: int = 240, h: int = 160):
+    """Faint texture moved by ``d_px`` under a shading that stays fixed to the image (the tip
+    light and the vignette move with the scope, the tissue does not): (a, b, mask)."""
+    tex = 60 + (_texture(h, w, 5).astype(np.float32) - 60) / 3
+    yy, xx = np.mgrid[:h, :w].astype(np.float32)
+    shade = 0.4 + ((xx - w / 2) ** 2 + (yy - h / 2) ** 2) / (0.45 * w) ** 2  # rim (nearest wall) brightest
+    moved = cv2.warpAffine(tex, np.float32([[1, 0, d_px[0]], [0, 1, d_px[1]]]), (w, h), flags=cv2.INTER_CUBIC,
+                           borderMode=cv2.BORDER_REFLECT)
+    a = np.clip(tex * shade, 0, 255).astype(np.uint8)
+    b = np.clip(moved * shade, 0, 255).astype(np.uint8)
+    return a, b, np.hypot(xx - w / 2, yy - h / 2) < 0.35 * w
+
+
+def test_gain_lk_follows_tissue_under_a_light_fixed_to_the_image():
+    """Under shading fixed to the image a patch that moves changes brightness; plain
+    Lucas-Kanade reads that as motion, :func:`gain_lk` (gain and offset per window) does not."""
+    from pipeline.sfm.flow import GainLK, gain_lk, grid_corners
+
+    d = np.array([1.3, -0.8])
+    a, b, mask = _lit_pair(tuple(d))
+    p, _ = grid_corners(a, mask, 8, 1e-6)  # the best corner of every cell: this is about the estimate
+    assert len(p) > 200
+    truth = p + d.astype(np.float32)
+    start = p.copy()  # from zero motion, as a flow without a prior would start
+    q, ok = gain_lk(a, b, p, start, GainLK(window_px=15, blur_px=1.5))
+    err_gain = np.linalg.norm(q[ok] - truth[ok], axis=1)
+    q_lk, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p.reshape(-1, 1, 2), start.reshape(-1, 1, 2), winSize=(15, 15),
+                                           maxLevel=1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    err_lk = np.linalg.norm(q_lk.reshape(-1, 2)[st.ravel() > 0] - truth[st.ravel() > 0], axis=1)
+    assert ok.mean() > 0.95
+    # measured: plain 0.52 px, gain 0.10 px (8-bit levels of a faint texture limit both)
+    assert np.median(err_lk) > 0.3  # the premise: the shading drags plain Lucas-Kanade
+    assert np.median(err_gain) < 0.15 and np.median(err_gain) < 0.3 * np.median(err_lk)
+
+
+def test_gain_lk_oracle_recovers_an_exact_gain_and_shift():
+    """Brute-force oracle: the same displacement found by an exhaustive search of the window's
+    best gain/offset-fitted sub-pixel shift (0.05 px grid) on a texture moved and brightened."""
+    from pipeline.sfm.flow import GainLK, gain_lk
+
+    tex = _texture(120, 160, 7).astype(np.float32)
+    d = np.array([0.35, -0.6])
+    b = 1.25 * cv2.warpAffine(tex, np.float32([[1, 0, d[0]], [0, 1, d[1]]]), (160, 120), flags=cv2.INTER_CUBIC,
+                              borderMode=cv2.BORDER_REFLECT) + 12.0
+    a8, b8 = np.clip(tex, 0, 255).astype(np.uint8), np.clip(b, 0, 255).astype(np.uint8)
+    p = np.array([[60.0, 50.0], [100.0, 70.0]], np.float32)
+    q, ok = gain_lk(a8, b8, p, p.copy(), GainLK(window_px=15, blur_px=0.0))
+    assert ok.all()
+    r = np.arange(-7, 8, dtype=np.float32)
+    dx, dy = np.meshgrid(r, r)
+    fa, fb = a8.astype(np.float32), b8.astype(np.float32)
+    for k in range(len(p)):
+        t = cv2.remap(fa, p[k, 0] + dx, p[k, 1] + dy, cv2.INTER_LINEAR).ravel()
+        best, arg = np.inf, None
+        for sx in np.arange(-1.0, 1.0001, 0.05):
+            for sy in np.arange(-1.0, 1.0001, 0.05):
+                w = cv2.remap(fb, (p[k, 0] + sx + dx).astype(np.float32), (p[k, 1] + sy + dy).astype(np.float32),
+                              cv2.INTER_LINEAR).ravel()
+                A = np.stack([t, np.ones_like(t)], 1)
+                cost = np.sum((w - A @ np.linalg.lstsq(A, w, rcond=None)[0]) ** 2)
+                if cost < best:
+                    best, arg = cost, np.array([sx, sy])
+        assert np.linalg.norm(q[k] - p[k] - arg) < 0.08  # within the oracle's grid step
+        assert np.linalg.norm(q[k] - p[k] - d) < 0.1
