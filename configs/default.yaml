@@ -351,8 +351,8 @@ sfm:
   # OpenCV's pyramidal Lucas-Kanade. The tip light moves with the scope and brightens the wall
   # it nears: plain Lucas-Kanade, and DIS alone, read that as motion and shorten the flow of
   # forward motion on faint texture. Measured on 11 realistic phantoms (4 anatomies, 1-3 seeds;
-  # ``docs/sfm.md``): dense median and completeness better on every one; against the authors'
-  # SfM of the real clips sinus-seq381-part1 1.19 -> 1.17 %, sinus-seq35 0.84 -> 0.64 % of the
+  # ``benchmarks/sfm_phantoms.md``): dense median and completeness better on every one; against the authors'
+  # SfM of the real clips sinus-seq381-part1 1.19 -> 1.17 %, sinus-seq35 0.84 -> 0.65 % of the
   # path.
   flow_refine_gain: true
   # Gaussian smoothing (px) of the frames for ``flow_refine_gain`` (sensor noise).

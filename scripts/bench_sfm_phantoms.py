@@ -93,8 +93,8 @@ def main() -> int:
         for name, sets in variants:
             r = sfm_row(run_dir, ph, sets, work / f"{ph.name}_{name}")
             rows.append({"run": str(run_dir), "phantom": str(ph), "variant": name, "overrides": sets, **r})
-            print(json.dumps({k: rows[-1][k] for k in ("phantom", "variant", "centre_rms_mm", "median_mm", "completeness")}),
-                  file=sys.stderr, flush=True)
+            brief = {k: rows[-1][k] for k in ("phantom", "variant", "centre_rms_mm", "median_mm", "completeness")}
+            print(json.dumps(brief), file=sys.stderr, flush=True)
     print(f"{'phantom':24s} {'variant':10s} {'reg':>7s} {'centres mm':>10s} {'median mm':>9s} {'p90 mm':>7s} "
           f"{'compl':>6s} {'points':>7s} {'median ratio':>12s}")
     for r in rows:
@@ -103,7 +103,8 @@ def main() -> int:
               f"{r['centre_rms_mm']:10.3f} {r['median_mm']:9.3f} {r['p90_mm']:7.3f} {r['completeness']:6.1%} "
               f"{r['points']:7d} {r['median_mm'] / first['median_mm']:12.2f}")
     try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
+                                text=True).stdout.strip()
     except OSError:
         commit = ""
     line = {"bench": "sfm_phantoms", "commit": commit, "cpus": os.cpu_count(), "load_average_1min": os.getloadavg()[0],

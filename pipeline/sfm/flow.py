@@ -7,7 +7,9 @@ span many frames (per-pair keypoints would give two-view tracks, which do not he
 
 1. frame 0 is seeded with the best corner (largest minimum eigenvalue of the structure tensor)
    of each ``grid_px`` cell inside the mask;
-2. every point of frame ``i`` is moved into frame ``i+1`` by DIS optical flow (OpenCV), and kept
+2. every point of frame ``i`` is moved into frame ``i+1`` by DIS optical flow (OpenCV), its end
+   point refined (``refine_lk_px``) by :func:`gain_lk`, a fit that allows the patch to brighten
+   or darken (the tip light moves with the scope), and kept
    only where the backward flow brings it back within ``fb_max_px`` (forward-backward check)
    and both ends lie in the masks (the checks of whether two frames overlap at all count the
    points consistent within ``overlap_fb_px``); survivors become keypoints of frame ``i+1`` with the same
@@ -197,7 +199,8 @@ def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def gain_lk(a: np.ndarray, b: np.ndarray, pts: np.ndarray, start: np.ndarray,
             settings: GainLK = GainLK()) -> tuple[np.ndarray, np.ndarray]:
-    """(refined end points (N, 2), converged (N,) bool) of ``pts`` of ``a`` moved to ``b``.
+    """(refined end points (N, 2), kept (N,) bool: finite and within the window of the start) of
+    ``pts`` of ``a`` moved to ``b``.
 
     Gauss-Newton on the window around each point, started at ``start``, of
     ``sum_x w(x) (b(q + x) - alpha a(p + x) - beta)^2`` over the end point ``q`` and a gain
@@ -210,7 +213,7 @@ def gain_lk(a: np.ndarray, b: np.ndarray, pts: np.ndarray, start: np.ndarray,
     """
     n = len(pts)
     if n == 0:
-        return start.astype(np.float32).reshape(-1, 2), np.zeros(0, bool)
+        return np.zeros((0, 2), np.float32), np.zeros(0, bool)
     fa, fb = a.astype(np.float32), b.astype(np.float32)
     if settings.blur_px > 0:
         fa = cv2.GaussianBlur(fa, (0, 0), settings.blur_px)
@@ -221,7 +224,8 @@ def gain_lk(a: np.ndarray, b: np.ndarray, pts: np.ndarray, start: np.ndarray,
     d = np.arange(-r, r + 1, dtype=np.float32)
     dx, dy = (m.ravel()[None] for m in np.meshgrid(d, d))
     wgt = np.exp(-(dx**2 + dy**2) / (2.0 * max(r / 2.0, 0.5) ** 2))  # (1, K)
-    out = np.asarray(start, np.float64).reshape(-1, 2).copy()
+    start = np.asarray(start, np.float64).reshape(-1, 2)
+    out = start.copy()
     ok = np.ones(n, bool)
     p = np.asarray(pts, np.float64).reshape(-1, 2)
     for s in range(0, n, 4096):  # remap maps must stay < 32767 wide
@@ -260,13 +264,12 @@ def gain_lk(a: np.ndarray, b: np.ndarray, pts: np.ndarray, start: np.ndarray,
             gain[i] += step[:, 2]
             offset[i] += step[:, 3]
             active[i] = np.linalg.norm(step[:, :2], axis=1) > 0.01  # OpenCV's Lucas-Kanade stops there too
-        ok[sl] = np.all(np.isfinite(q), 1) & (np.linalg.norm(q - np.asarray(start, np.float64).reshape(-1, 2)[sl], axis=1) < 2.0 * r)
-        out[sl] = q
+        ok[sl] = np.all(np.isfinite(q), 1) & (np.linalg.norm(q - start[sl], axis=1) < 2.0 * r)
     return out.astype(np.float32), ok
 
 
-def _flow_engines(preset: str, finest_scale: int | None, refine_lk_px: int,
-                  refine_gain: bool = False, refine_blur_px: float = 1.5) -> tuple[cv2.DISOpticalFlow, dict | GainLK | None]:
+def _flow_engines(preset: str, finest_scale: int | None, refine_lk_px: int, refine_gain: bool = False,
+                  refine_blur_px: float = 1.5) -> tuple[cv2.DISOpticalFlow, dict | GainLK | None]:
     """(DIS flow object, end-point refinement: Lucas-Kanade settings, :class:`GainLK`, or None
     when ``refine_lk_px`` is 0) of :func:`track`."""
     dis = dis_flow(preset)
