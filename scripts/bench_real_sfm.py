@@ -70,6 +70,7 @@ VARIANTS: dict[str, tuple[str, dict]] = {
                    "the highlights)", {"flow_fill_masked_px": 3.0}),
     "flow-track4": ("flow tracks end after 4 keyframes (flow error adds up along a track)", {"flow_max_track_frames": 4}),
     "flow-track6": ("flow tracks end after 6 keyframes", {"flow_max_track_frames": 6}),
+    "flow-track10": ("flow tracks end after 10 keyframes", {"flow_max_track_frames": 10}),
     "flow-anchor11": ("flow points re-aligned to their track's first keypoint (Lucas-Kanade, 11 px)",
                       {"flow_anchor_lk_px": 11}),
     "flow-eig2": ("flow seeded only where the structure tensor's smaller eigenvalue is >= 2e-4 (default 1e-4): "
