@@ -230,7 +230,7 @@ def gain_lk(a: np.ndarray, b: np.ndarray, pts: np.ndarray, start: np.ndarray,
     p = np.asarray(pts, np.float64).reshape(-1, 2)
     for s in range(0, n, 4096):  # remap maps must stay < 32767 wide
         sl = slice(s, min(s + 4096, n))
-        tmpl = _bilinear(fa, p[sl, :1] + dx, p[sl, 1:] + dy)
+        tmpl = _patches(fa, p[sl], r)
         # the template's own normal-equation entries do not change over the iterations
         tw = tmpl * wgt
         t_tt, t_t1, t_11 = (tw * tmpl).sum(1), tw.sum(1), np.full(len(tmpl), wgt.sum())
