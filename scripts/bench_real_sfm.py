@@ -78,6 +78,9 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "flow-eig3": ("flow seeded only where the smaller eigenvalue is >= 3e-4", {"flow_min_eig": 3e-4}),
     "flow-anchor11-renew": ("anchored flow, a point the anchor cannot follow anchored anew instead of ending its track",
                             {"flow_anchor_lk_px": 11, "flow_anchor_renew": True}),
+    "flow-grid6": ("flow keypoint grid 6 px (default 8): more flow points per frame to average the flow's random error",
+                   {"flow_grid_px": 6}),
+    "flow-grid4": ("flow keypoint grid 4 px", {"flow_grid_px": 4}),
     "flow-gain15": ("flow end points refined with a gain and offset per 15 px window on smoothed frames (the tip light "
                     "brightens the wall it nears)", {"flow_refine_lk_px": 15, "flow_refine_gain": True}),
 }
