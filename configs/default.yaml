@@ -659,6 +659,12 @@ register:
   search_rays_fine: 48
   # Tolerance of a ray's log scale around the hypothesis' median (0.1 = 10 %).
   search_log_tolerance: 0.1
+  # When > 0, the search's rays are cast only towards points off the view's rim: points whose
+  # neighbours' centroid lies more than this many times their mean distance away along the
+  # surface (one-sided neighbourhoods), and their neighbours, are left out
+  # (:func:`pipeline.register.search.interior`). 0: rays spread over the whole view (the first
+  # search; ``search_retry_rim_shift`` for the second).
+  search_rim_shift: 0.0
   # Hypotheses kept from the table scoring for the exact ray re-scoring.
   search_keep: 8000
   # Hypotheses (best by exact rays) improved by random hill climbing off the grid.
@@ -692,6 +698,14 @@ register:
   # The second search's log-scale tolerance (``search_log_tolerance``): wider, for a view whose
   # true pose the table, a few mm and degrees off, scores at the edge of the first's.
   search_retry_log_tolerance: 0.15
+  # The second search's ``search_rim_shift``: its rays avoid the view's rim. Rays along the
+  # rim's directions slip past the end of an open CT patch or graze the wall that bounds the view,
+  # so they find no wall, or another one, even at the true pose (up to 5 of the 12 table rays on
+  # the nasal patches' views). The second search runs where the first failed, so other rays
+  # make it a second, partly independent draw (``benchmarks/register.md``: nasal patches
+  # automatic 24 -> 25 of 28 observable views within 0.5 mm; the rim left out of both
+  # searches instead changed which views were found, not how many).
+  search_retry_rim_shift: 0.45
   # Rotations sampled within the prior's rotation tolerance.
   prior_rotations: 500
   # With a prior: hypotheses verified by the batched ICP and the free-space test (the

@@ -138,6 +138,34 @@ def supported(points: np.ndarray, k: int = 10, factor: float = 2.0) -> np.ndarra
     return keep if keep.sum() >= 4 * k else np.ones(len(P), bool)
 
 
+def interior(points: np.ndarray, max_shift: float, k: int = 32, rings: int = 2) -> np.ndarray:
+    """(N,) True for points away from the cloud's edge: the centroid of a point's ``k``
+    neighbours lies within ``max_shift`` x their mean distance of it, along the surface (at an edge the
+    neighbours all lie to one side: about 0.6), and no point within ``rings - 1`` neighbour
+    rings of it is an edge point. The ray subsets are drawn from these. Their
+    farthest-point sampling of directions otherwise picks the view's rim, and a ray
+    along the rim's deformed or noisy direction slips past the end of an open CT patch or
+    grazes the wall that bounds the view: it finds no wall, or a different one, even at the
+    true pose (on the nasal patches up to 5 of 12 rays). ``max_shift`` <= 0: every point."""
+    from scipy.spatial import cKDTree
+
+    P = np.asarray(points, np.float64)
+    if max_shift <= 0 or len(P) <= 4 * k:
+        return np.ones(len(P), bool)
+    dist, nb = cKDTree(P).query(P, k=k + 1)
+    Q = P[nb[:, 1:]]
+    off = Q.mean(axis=1) - P
+    # in the tangent plane only: noise along the normal offsets the centroid anywhere
+    C = np.einsum("nki,nkj->nij", Q - Q.mean(axis=1, keepdims=True), Q - Q.mean(axis=1, keepdims=True))
+    normal = np.linalg.eigh(C)[1][:, :, 0]
+    off -= np.einsum("ni,ni->n", off, normal)[:, None] * normal
+    shift = np.linalg.norm(off, axis=1) / np.maximum(dist[:, 1:].mean(axis=1), 1e-300)
+    edge = shift > max_shift
+    for _ in range(rings - 1):
+        edge = edge | edge[nb[:, 1:9]].any(axis=1)
+    return ~edge
+
+
 def _robust_scale(log_ratio: np.ndarray, weight: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Median of the log scales along the last axis, the count of rays within ``tol`` of it
     and the mean clipped deviation (tie-break). A ray's deviation is weighted by its length
@@ -185,7 +213,10 @@ def camera_search(points: np.ndarray, cameras: np.ndarray, target, space: FreeSp
 
     t0 = time.perf_counter()
     R, pos, log_s = _search_space(table, rays, cfg, prior, rng)
-    sup = np.flatnonzero(supported(rays.P))
+    sup = supported(rays.P)
+    inner = sup.copy()
+    inner[sup] = interior(rays.P[sup], cfg.search_rim_shift)
+    sup = np.flatnonzero(inner if inner.sum() >= 40 else sup)
     best_key = _score_table(table, rays, sup, R, pos, log_s, cfg)
     evaluated = len(pos) * len(R)
     timings["score"] = time.perf_counter() - t0

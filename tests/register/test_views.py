@@ -502,3 +502,36 @@ def test_register_stage_rejects_a_mesh_in_metres(tmp_path, airway):
     np.save(cloud, V[:100])
     with pytest.raises(InputError, match="looks like metres; pass --units m"):
         run(RegisterConfig(), cloud=cloud, ct_mesh=mesh, out_dir=tmp_path / "o")
+
+
+def test_search_rays_avoid_the_rim_of_an_open_patch():
+    """Rays towards the rim of a view slip past the end of an open CT patch at the true pose;
+    the rays the search casts are drawn from points off the rim, and all of them meet it."""
+    from pipeline.register import search as se
+
+    g = np.linspace(-10.0, 10.0, 41)
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    V = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1)
+    n = len(g)
+    i, j = np.meshgrid(np.arange(n - 1), np.arange(n - 1), indexing="ij")
+    a = (i * n + j).ravel()
+    F = np.concatenate([np.stack([a, a + n, a + 1], 1), np.stack([a + 1, a + n, a + n + 1], 1)])
+    space = FreeSpace(V, F)
+    rng = np.random.default_rng(3)
+    P = np.column_stack([rng.uniform(-10, 10, (6000, 2)), np.zeros(6000)])
+    P += rng.normal(scale=0.1, size=P.shape)  # noise carries rim points past the patch's end
+    camera = np.array([0.0, 0.0, 6.0])
+    inner = se.interior(P, 0.45)
+    r = np.linalg.norm(P[:, :2], axis=1, ord=np.inf)
+    # the edge band goes, the inside stays (the centroid of random neighbours wanders a little)
+    assert inner[r < 8.0].mean() > 0.95 and inner[r > 9.9].mean() < 0.01
+    assert np.all(se.interior(P[:100], 0.45)) and np.all(se.interior(P, 0.0))  # too few to judge; off
+
+    def misses(points):
+        d = points - camera
+        d = d[se._spread_subset(d / np.linalg.norm(d, axis=1, keepdims=True), 48)]
+        return int(np.sum(~np.isfinite(space.cast(np.repeat(camera[None], len(d), 0),
+                                                  d / np.linalg.norm(d, axis=1, keepdims=True)))))
+
+    assert misses(P) >= 5  # farthest-point sampling of directions picks the rim
+    assert misses(P[inner]) == 0
