@@ -140,13 +140,13 @@ def supported(points: np.ndarray, k: int = 10, factor: float = 2.0) -> np.ndarra
 
 def interior(points: np.ndarray, max_shift: float, k: int = 32, rings: int = 2) -> np.ndarray:
     """(N,) True for points away from the cloud's edge: the centroid of a point's ``k``
-    neighbours lies within ``max_shift`` x their mean distance of it, along the surface (at an edge the
-    neighbours all lie to one side: about 0.6), and no point within ``rings - 1`` neighbour
-    rings of it is an edge point. The ray subsets are drawn from these. Their
-    farthest-point sampling of directions otherwise picks the view's rim, and a ray
-    along the rim's deformed or noisy direction slips past the end of an open CT patch or
-    grazes the wall that bounds the view: it finds no wall, or a different one, even at the
-    true pose (on the nasal patches up to 5 of 12 rays). ``max_shift`` <= 0: every point."""
+    neighbours lies within ``max_shift`` x their mean distance of it, along the surface (at an
+    edge the neighbours all lie to one side: about 0.6), and no point within ``rings - 1``
+    neighbour rings of it is an edge point. The ray subsets are drawn from these. Their
+    farthest-point sampling of directions otherwise picks the view's rim, and a ray along the
+    rim's deformed or noisy direction slips past the end of an open CT patch or grazes the wall
+    that bounds the view: it finds no wall, or a different one, even at the true pose (on the
+    nasal patches up to 5 of 12 rays). ``max_shift`` <= 0: every point."""
     from scipy.spatial import cKDTree
 
     P = np.asarray(points, np.float64)
@@ -216,7 +216,7 @@ def camera_search(points: np.ndarray, cameras: np.ndarray, target, space: FreeSp
     sup = supported(rays.P)
     inner = sup.copy()
     inner[sup] = interior(rays.P[sup], cfg.search_rim_shift)
-    sup = np.flatnonzero(inner if inner.sum() >= 40 else sup)
+    sup = np.flatnonzero(inner if inner.sum() >= 40 else sup)  # a view with almost no inside keeps its rim
     best_key = _score_table(table, rays, sup, R, pos, log_s, cfg)
     evaluated = len(pos) * len(R)
     timings["score"] = time.perf_counter() - t0
