@@ -154,10 +154,11 @@ def interior(points: np.ndarray, max_shift: float, k: int = 32, rings: int = 2) 
         return np.ones(len(P), bool)
     dist, nb = cKDTree(P).query(P, k=k + 1)
     Q = P[nb[:, 1:]]
-    off = Q.mean(axis=1) - P
+    centroid = Q.mean(axis=1)
+    off = centroid - P
     # in the tangent plane only: noise along the normal offsets the centroid anywhere
-    C = np.einsum("nki,nkj->nij", Q - Q.mean(axis=1, keepdims=True), Q - Q.mean(axis=1, keepdims=True))
-    normal = np.linalg.eigh(C)[1][:, :, 0]
+    X = Q - centroid[:, None]
+    normal = np.linalg.eigh(np.einsum("nki,nkj->nij", X, X))[1][:, :, 0]
     off -= np.einsum("ni,ni->n", off, normal)[:, None] * normal
     shift = np.linalg.norm(off, axis=1) / np.maximum(dist[:, 1:].mean(axis=1), 1e-300)
     edge = shift > max_shift
