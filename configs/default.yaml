@@ -673,6 +673,10 @@ register:
   search_climb_rounds: 8
   # Hypotheses refined together by a short trimmed ICP and checked for the camera path's free space.
   search_verify: 300
+  # Beside the climbed hypotheses, the best table hypothesis of each of this many distinct
+  # positions (in the table's order) goes straight to the batched ICP, unclimbed (the first
+  # search; ``search_retry_verify_table`` for the second).
+  search_verify_table: 0
   # Iterations of that batched ICP.
   search_icp_iterations: 8
   # Cloud points of that batched ICP.
@@ -706,6 +710,11 @@ register:
   # automatic 24 -> 25 of 28 observable views within 0.5 mm; the rim left out of both
   # searches instead changed which views were found, not how many).
   search_retry_rim_shift: 0.45
+  # The second search's ``search_verify_table``. In a narrow slit a hypothesis 1.5-2 mm and
+  # 9 deg from the truth (the table's nearest) fails the exact rays against wrong poses that
+  # agree by chance, and the hill climbing never starts from it; the ICP corrects such a grid
+  # step, and the verified fit then ranks it first.
+  search_retry_verify_table: 300
   # Rotations sampled within the prior's rotation tolerance.
   prior_rotations: 500
   # With a prior: hypotheses verified by the batched ICP and the free-space test (the

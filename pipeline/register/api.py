@@ -480,7 +480,7 @@ def _register_with_cameras(P, C, target, vertices, faces, cfg: RegisterConfig, *
         # the true pose's basin (its table scores it a few mm and degrees off)
         cfg2 = replace(cfg, search_directions=cfg.search_retry_directions, search_rolls=cfg.search_retry_rolls,
                        search_keep=cfg.search_retry_keep, search_log_tolerance=cfg.search_retry_log_tolerance,
-                       search_rim_shift=cfg.search_retry_rim_shift)
+                       search_rim_shift=cfg.search_retry_rim_shift, search_verify_table=cfg.search_retry_verify_table)
         t2: dict[str, float] = {}
         res2, refined2 = _search_and_refine(P, C, P_ref, target, space, cfg2, noise, prior=None, threads=threads,
                                             seed=cfg.seed + 1, timings=t2)

@@ -109,6 +109,11 @@ class RegisterConfig:
     search_verify: int = 300
     """Hypotheses refined together by a short trimmed ICP and checked for the camera path's free space."""
 
+    search_verify_table: int = 0
+    """Beside the climbed hypotheses, the best table hypothesis of each of this many distinct
+    positions (in the table's order) goes straight to the batched ICP, unclimbed (the first
+    search; ``search_retry_verify_table`` for the second)."""
+
     search_icp_iterations: int = 8
     """Iterations of that batched ICP."""
 
@@ -152,6 +157,12 @@ class RegisterConfig:
     make it a second, partly independent draw (``benchmarks/register.md``: nasal patches
     automatic 24 -> 25 of 28 observable views within 0.5 mm; the rim left out of both
     searches instead changed which views were found, not how many)."""
+
+    search_retry_verify_table: int = 300
+    """The second search's ``search_verify_table``. In a narrow slit a hypothesis 1.5-2 mm and
+    9 deg from the truth (the table's nearest) fails the exact rays against wrong poses that
+    agree by chance, and the hill climbing never starts from it; the ICP corrects such a grid
+    step, and the verified fit then ranks it first."""
 
     prior_rotations: int = 500
     """Rotations sampled within the prior's rotation tolerance."""

@@ -10,7 +10,9 @@ number of sampled rays whose scale agrees with their median, which also fixes th
 (:class:`~pipeline.register.freespace.LumenTable`), so millions of hypotheses are scored per
 second; the best few thousand are re-scored with exact ray casts and more rays, the best
 hundred with closest-point distances of the whole transform and the camera path's free
-space, and the best distinct ones go to the refinement.
+space (the second search also sends the table's best hypothesis at each of a few hundred
+positions there unclimbed: ``search_verify_table``), and the best distinct ones go to the
+refinement.
 
 Without camera centres (:func:`bare_search`): the older principal-axes candidates and a
 batched coarse ICP (:mod:`pipeline.register.init`).
@@ -225,12 +227,17 @@ def camera_search(points: np.ndarray, cameras: np.ndarray, target, space: FreeSp
         return SearchResult([], evaluated, timings)
 
     t0 = time.perf_counter()
-    Xh, Rh, med, score2 = _climb(table, space, rays, sup, table.positions[best_key[:, 0]], R[best_key[:, 1]], log_s, cfg, rng)
+    Xk, Rk = table.positions[best_key[:, 0]], R[best_key[:, 1]]
+    Xh, Rh, med, score2, med_kept, score_kept = _climb(table, space, rays, sup, Xk, Rk, log_s, cfg, rng)
     n_verify, n_starts = ((cfg.search_verify, cfg.search_starts) if prior is None
                           else (cfg.prior_verify, cfg.prior_starts + cfg.prior_retry_starts))
     order = np.argsort(-score2)[:n_verify]
     order = order[np.isfinite(score2[order])]
     Ts = _similarity(Xh[order], np.exp(med[order]), Rh[order], rays.c0)
+    if cfg.search_verify_table > 0:
+        j = best_per_position(best_key[:, 0], cfg.search_verify_table)
+        j = j[np.isfinite(score_kept[j])]
+        Ts = np.concatenate([Ts, _similarity(Xk[j], np.exp(med_kept[j]), Rk[j], rays.c0)])
     timings["rays"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -327,12 +334,20 @@ def _score_table(table, rays: _Rays, sup: np.ndarray, R: np.ndarray, pos: np.nda
     return np.stack([jj[flat // len(R)], flat % len(R)], -1)
 
 
+def best_per_position(position_keys: np.ndarray, n: int) -> np.ndarray:
+    """Indices of the first (best-ranked) hypothesis of each distinct table position in
+    ``position_keys`` (ranked best first), in rank order, at most ``n``."""
+    _, first = np.unique(np.asarray(position_keys), return_index=True)
+    return np.sort(first)[:n]
+
+
 def _climb(table, space: FreeSpace, rays: _Rays, sup: np.ndarray, Xh: np.ndarray, Rh: np.ndarray, log_s, cfg,
            rng: np.random.Generator):
     """Exact rays (cast through the CT, ``cfg.search_rays_fine`` of them) from the table's best
     hypotheses, then hill climbing off the grid: the table's positions and rotations are a few
     mm and degrees apart, which is more than thin views tolerate. Returns (positions,
-    rotations, log scales, scores) of the ``cfg.search_climb`` best."""
+    rotations, log scales, scores) of the ``cfg.search_climb`` best, then the exact rays' log
+    scales and scores of every hypothesis given (in their order)."""
     d, L = rays.d, rays.L
     sub2 = sup[_spread_subset(d[sup], cfg.search_rays_fine)]
     w2 = L[sub2] / np.median(L[sub2])
@@ -344,9 +359,9 @@ def _climb(table, space: FreeSpace, rays: _Rays, sup: np.ndarray, Xh: np.ndarray
         m, c, dv = _robust_scale(lr, w2, cfg.search_log_tolerance)
         return m, np.where((m >= log_s[0]) & (m <= log_s[1]), c - dv / cfg.search_log_tolerance, -np.inf)
 
-    med, score2 = exact(Xh, Rh)
-    top = np.argsort(-score2)[: cfg.search_climb]
-    Xh, Rh, med, score2 = Xh[top], Rh[top], med[top], score2[top]
+    med_kept, score_kept = exact(Xh, Rh)
+    top = np.argsort(-score_kept)[: cfg.search_climb]
+    Xh, Rh, med, score2 = Xh[top], Rh[top], med_kept[top], score_kept[top]
     for rnd in range(cfg.search_climb_rounds):
         shrink = 0.6 ** rnd
         Xq = Xh + rng.normal(scale=table.spacing_mm / 3 * shrink, size=Xh.shape)
@@ -356,7 +371,7 @@ def _climb(table, space: FreeSpace, rays: _Rays, sup: np.ndarray, Xh: np.ndarray
         mq, sq = exact(Xq, Rq)
         better = sq > score2
         Xh[better], Rh[better], med[better], score2[better] = Xq[better], Rq[better], mq[better], sq[better]
-    return Xh, Rh, med, score2
+    return Xh, Rh, med, score2, med_kept, score_kept
 
 
 def _verify(P: np.ndarray, C: np.ndarray, Ts: np.ndarray, target, space: FreeSpace, log_s, cfg,

@@ -535,3 +535,56 @@ def test_search_rays_avoid_the_rim_of_an_open_patch():
 
     assert misses(P) >= 5  # farthest-point sampling of directions picks the rim
     assert misses(P[inner]) == 0
+
+
+def test_best_per_position_matches_a_loop_oracle():
+    from pipeline.register.search import best_per_position
+
+    rng = np.random.default_rng(5)
+    for n_keys, n_pos, cap in ((0, 5, 3), (1, 1, 1), (50, 7, 100), (500, 60, 20), (500, 600, 1000)):
+        keys = rng.integers(0, n_pos, n_keys)
+        seen, want = set(), []
+        for i, k in enumerate(keys):  # ranked best first: the first time a position appears wins
+            if k not in seen:
+                seen.add(k)
+                want.append(i)
+        assert best_per_position(keys, cap).tolist() == want[:cap]
+
+
+def test_second_search_verifies_table_hypotheses_it_would_not_climb():
+    """The nasal patches' view 80 of the benchmark (``scripts/bench_register.py`` seed 10): the
+    cameras' centroid sits 1.1 mm from a wall of a narrow slit. The table's hypotheses nearest the
+    truth (1.5-2 mm, 9 deg off) lose the exact rays to wrong poses that agree by chance, so the
+    climbing never starts from them; sent straight to the batched ICP
+    (``search_retry_verify_table``) one lands in the truth's basin, and the registration succeeds.
+    The view is rebuilt from the generator's state at that view (the benchmark draws a prior
+    between views)."""
+    from dataclasses import replace
+
+    from pipeline.spatial.meshes import load_upper_airway_mm
+    from tests.conftest import shared_path
+
+    shared_path("upper-airway-pd01")
+    V, F = load_upper_airway_mm(shared_path(), ("vest", "olf", "resp2"))
+    target, space = Target.from_mesh(V, F), FreeSpace(V, F)
+    rng = np.random.default_rng()
+    rng.bit_generator.state = {"bit_generator": "PCG64", "has_uint32": 0, "uinteger": 3434578926,
+                               "state": {"state": 35722162887461228070872666891819054439,
+                                         "inc": 155168332176707774904512248224851075529}}
+    v = ViewMaker(V, F, air_side=PD01_AIR_SIDE).make(rng, deform_mm=0.3)
+    assert v.observable
+    cfg = RegisterConfig(threads=2)
+    retry = replace(cfg, search_directions=cfg.search_retry_directions, search_rolls=cfg.search_retry_rolls,
+                    search_keep=cfg.search_retry_keep, search_log_tolerance=cfg.search_retry_log_tolerance,
+                    search_rim_shift=cfg.search_retry_rim_shift)
+    errors = {}
+    for n in (0, cfg.search_retry_verify_table):
+        res = camera_search(v.points, v.cameras_cloud, target, space, replace(retry, search_verify_table=n),
+                            threads=2, seed=cfg.seed + 1)
+        errors[n] = [registration_errors_mm(h.T_ct_from_cloud, v)[0] for h in res.hypotheses]
+    assert min(errors[0]) > 20.0, errors[0]
+    # ranked first by the verified fit, a few mm off (the full refinement finishes it)
+    assert errors[cfg.search_retry_verify_table][0] < 10.0, errors
+    reg = register_points(v.points, target.tree, V, F, cfg, target=target, cameras=v.cameras_cloud, space=space)
+    err, err_cam = registration_errors_mm(reg.T_ct_from_cloud, v)
+    assert reg.success and err <= 0.5 and err_cam <= 0.5, (err, err_cam, reg.failure_reason)
