@@ -71,6 +71,10 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "flow-track4": ("flow tracks end after 4 keyframes (flow error adds up along a track)", {"flow_max_track_frames": 4}),
     "flow-track6": ("flow tracks end after 6 keyframes", {"flow_max_track_frames": 6}),
     "flow-track10": ("flow tracks end after 10 keyframes", {"flow_max_track_frames": 10}),
+    "track4-fb0.5": ("flow tracks end after 4 keyframes, forward-backward limit 0.5 px",
+                     {"flow_max_track_frames": 4, "flow_fb_max_px": 0.5}),
+    "track6-fb0.5": ("flow tracks end after 6 keyframes, forward-backward limit 0.5 px",
+                     {"flow_max_track_frames": 6, "flow_fb_max_px": 0.5}),
     "flow-anchor11": ("flow points re-aligned to their track's first keypoint (Lucas-Kanade, 11 px)",
                       {"flow_anchor_lk_px": 11}),
     "flow-eig2": ("flow seeded only where the structure tensor's smaller eigenvalue is >= 2e-4 (default 1e-4): "
