@@ -675,8 +675,12 @@ register:
   search_verify: 300
   # Beside the climbed hypotheses, the best table hypothesis of each of this many distinct
   # positions (in the table's order) goes straight to the batched ICP, unclimbed (the first
-  # search; ``search_retry_verify_table`` for the second).
-  search_verify_table: 0
+  # search; ``search_retry_verify_table`` for the second; not used with a prior, where its
+  # effect has not been measured). The ICP corrects a grid step that the exact rays
+  # cannot (``benchmarks/register.md``: on the closed nasal phantom 77 -> 78 of 82 observable
+  # views within 0.5 mm, the real airway and the nasal patches identical view for view, for
+  # about 0.6-1 s more per view).
+  search_verify_table: 300
   # Iterations of that batched ICP.
   search_icp_iterations: 8
   # Cloud points of that batched ICP.
@@ -713,7 +717,7 @@ register:
   # The second search's ``search_verify_table``. In a narrow slit a hypothesis 1.5-2 mm and
   # 9 deg from the truth (the table's nearest) fails the exact rays against wrong poses that
   # agree by chance, and the hill climbing never starts from it; the ICP corrects such a grid
-  # step, and the verified fit then ranks it first.
+  # step, and the verified fit then ranks it first (nasal patches 25 -> 27 of 28).
   search_retry_verify_table: 300
   # Rotations sampled within the prior's rotation tolerance.
   prior_rotations: 500

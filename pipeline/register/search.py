@@ -10,8 +10,8 @@ number of sampled rays whose scale agrees with their median, which also fixes th
 (:class:`~pipeline.register.freespace.LumenTable`), so millions of hypotheses are scored per
 second; the best few thousand are re-scored with exact ray casts and more rays, the best
 hundred with closest-point distances of the whole transform and the camera path's free
-space (the second search also sends the table's best hypothesis at each of a few hundred
-positions there unclimbed: ``search_verify_table``), and the best distinct ones go to the
+space (without a prior the table's best hypothesis at each of a few hundred positions also
+goes there unclimbed: ``search_verify_table``), and the best distinct ones go to the
 refinement.
 
 Without camera centres (:func:`bare_search`): the older principal-axes candidates and a
@@ -234,7 +234,7 @@ def camera_search(points: np.ndarray, cameras: np.ndarray, target, space: FreeSp
     order = np.argsort(-score2)[:n_verify]
     order = order[np.isfinite(score2[order])]
     Ts = _similarity(Xh[order], np.exp(med[order]), Rh[order], rays.c0)
-    if cfg.search_verify_table > 0:
+    if cfg.search_verify_table > 0 and prior is None:  # with a prior: unmeasured, so left out
         j = best_per_position(best_key[:, 0], cfg.search_verify_table)
         j = j[np.isfinite(score_kept[j])]
         Ts = np.concatenate([Ts, _similarity(Xk[j], np.exp(med_kept[j]), Rk[j], rays.c0)])

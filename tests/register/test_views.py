@@ -412,15 +412,16 @@ def test_barrier_walk_visits_every_step_once_coarse_first():
 
 
 def test_second_search_recovers_a_pose_the_first_missed(airway):
-    """A first search too coarse to find the pose (4 directions x 2 rolls) fails on the fit;
-    the second, finer one (on by default) finds it and the verdict passes."""
+    """A first search too coarse to find the pose (4 directions x 2 rolls, only climbed
+    hypotheses verified) fails on the fit; the second, finer one (on by default) finds it and
+    the verdict passes."""
     V, F, target, space, maker = airway
     v = _observable_view(maker, 2, min_eig=0.03)
     # 6 climbing rounds: with 8 the refinement of this first search's starts (all >= 20 mm off)
     # happens to land on the pose, and the second search would not be needed
     cfg = RegisterConfig(threads=2, search_positions=800, search_directions=4, search_rolls=2, search_keep=200,
-                         search_climb=100, search_climb_rounds=6, search_retry_directions=60, search_retry_rolls=10,
-                         search_retry_keep=2000)
+                         search_climb=100, search_climb_rounds=6, search_verify_table=0, search_retry_directions=60,
+                         search_retry_rolls=10, search_retry_keep=2000)
     first = camera_search(v.points, v.cameras_cloud, target, space, cfg, threads=2)
     assert min(registration_errors_mm(h.T_ct_from_cloud, v)[0] for h in first.hypotheses) > 5.0
     reg = register_points(v.points, target.tree, V, F, cfg, target=target, cameras=v.cameras_cloud, space=space)
