@@ -8,7 +8,7 @@ warm-started closest points, then an honest assessment (success, confidence, fai
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -478,9 +478,7 @@ def _register_with_cameras(P, C, target, vertices, faces, cfg: RegisterConfig, *
         # the fit fails on its residuals, free space, margin or convergence (or, in a narrow
         # lumen, a wrong pose fails only as weakly observable): the grid search likely missed
         # the true pose's basin (its table scores it a few mm and degrees off)
-        cfg2 = replace(cfg, search_directions=cfg.search_retry_directions, search_rolls=cfg.search_retry_rolls,
-                       search_keep=cfg.search_retry_keep, search_log_tolerance=cfg.search_retry_log_tolerance,
-                       search_rim_shift=cfg.search_retry_rim_shift, search_verify_table=cfg.search_retry_verify_table)
+        cfg2 = cfg.retry_search()
         t2: dict[str, float] = {}
         res2, refined2 = _search_and_refine(P, C, P_ref, target, space, cfg2, noise, prior=None, threads=threads,
                                             seed=cfg.seed + 1, timings=t2)

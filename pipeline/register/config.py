@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 
 @dataclass
@@ -323,3 +323,9 @@ class RegisterConfig:
     fit) exceeds this fails as weakly observable: the accuracy a success claims (mm). The
     prediction is not an upper bound: on 46 real-airway views one was 0.72 mm off at 0.77
     predicted (benchmarks/register.md)."""
+
+    def retry_search(self) -> "RegisterConfig":
+        """These settings with the ``search_retry_*`` values in place of the first search's."""
+        return replace(self, search_directions=self.search_retry_directions, search_rolls=self.search_retry_rolls,
+                       search_keep=self.search_retry_keep, search_log_tolerance=self.search_retry_log_tolerance,
+                       search_rim_shift=self.search_retry_rim_shift, search_verify_table=self.search_retry_verify_table)

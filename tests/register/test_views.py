@@ -575,9 +575,7 @@ def test_second_search_verifies_table_hypotheses_it_would_not_climb():
     v = ViewMaker(V, F, air_side=PD01_AIR_SIDE).make(rng, deform_mm=0.3)
     assert v.observable
     cfg = RegisterConfig(threads=2)
-    retry = replace(cfg, search_directions=cfg.search_retry_directions, search_rolls=cfg.search_retry_rolls,
-                    search_keep=cfg.search_retry_keep, search_log_tolerance=cfg.search_retry_log_tolerance,
-                    search_rim_shift=cfg.search_retry_rim_shift)
+    retry = cfg.retry_search()
     errors = {}
     for n in (0, cfg.search_retry_verify_table):
         res = camera_search(v.points, v.cameras_cloud, target, space, replace(retry, search_verify_table=n),
