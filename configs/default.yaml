@@ -423,12 +423,14 @@ sfm:
   refine_intrinsics: false
   # Seed of COLMAP's RANSAC and mapper.
   random_seed: 0
-  # Threads for extraction, matching and mapping (-1 = all cores).
+  # Threads for extraction, matching and mapping (-1 = all cores); used only when
+  # ``deterministic`` is off.
   num_threads: 2
-  # Extract features and map on one thread (matching stays threaded), so that the same
-  # frames give bit-identical poses and a rerun or a resumed run reproduces a run. Threaded
-  # extraction numbers the images in the order the threads finish, and threaded bundle
-  # adjustment sums in a varying order. False: everything with ``num_threads``.
+  # Extract features, match and map on one thread, so that the same frames give
+  # bit-identical poses and a rerun or a resumed run reproduces a run. Threaded extraction
+  # numbers the images in the order the threads finish, threaded CPU matching now and then
+  # loses matches of one image's pairs, and threaded bundle adjustment sums in a varying order.
+  # False: everything with ``num_threads``.
   deterministic: true
 # Stage 2b: navigation-tracker poses (metric scale, registration prior); runs with --tracker.
 tracker:

@@ -211,6 +211,7 @@ def sift_and_matches(fs: FrameSet, mask: np.ndarray, work: Path) -> tuple[np.nda
     import pycolmap
 
     from pipeline.sfm.config import SfmConfig
+    from pipeline.sfm.stage import matching_threads
 
     cfg = SfmConfig()
     pycolmap.logging.minloglevel = 2
@@ -243,7 +244,7 @@ def sift_and_matches(fs: FrameSet, mask: np.ndarray, work: Path) -> tuple[np.nda
     pycolmap.extract_features(db_path, img_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                               reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
     match = pycolmap.FeatureMatchingOptions()
-    match.num_threads = cfg.num_threads
+    match.num_threads = matching_threads(cfg)
     match.use_gpu = False
     pairing = pycolmap.SequentialPairingOptions()
     pairing.overlap = 1

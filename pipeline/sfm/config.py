@@ -198,10 +198,12 @@ class SfmConfig:
     """Seed of COLMAP's RANSAC and mapper."""
 
     num_threads: int = 2
-    """Threads for extraction, matching and mapping (-1 = all cores)."""
+    """Threads for extraction, matching and mapping (-1 = all cores); used only when
+    ``deterministic`` is off."""
 
     deterministic: bool = True
-    """Extract features and map on one thread (matching stays threaded), so that the same
-    frames give bit-identical poses and a rerun or a resumed run reproduces a run. Threaded
-    extraction numbers the images in the order the threads finish, and threaded bundle
-    adjustment sums in a varying order. False: everything with ``num_threads``."""
+    """Extract features, match and map on one thread, so that the same frames give
+    bit-identical poses and a rerun or a resumed run reproduces a run. Threaded extraction
+    numbers the images in the order the threads finish, threaded CPU matching now and then
+    loses matches of one image's pairs, and threaded bundle adjustment sums in a varying order.
+    False: everything with ``num_threads``."""

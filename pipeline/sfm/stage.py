@@ -488,13 +488,24 @@ def _verification_options(cfg: SfmConfig, pycolmap):
     return verify
 
 
+def matching_threads(cfg: SfmConfig) -> int:
+    """Threads of COLMAP's CPU SIFT matcher: one when ``cfg.deterministic``.
+
+    Threaded, the matcher now and then returns fewer matches for the pairs of one image: on the
+    demo's identical keyframes, 1 run in 21 had pairs (17, 18) and (17, 19) with 143 and 169
+    matches instead of 313 and 218, and camera centres 1e-3 apart. One thread gave the same
+    matches in every run; it costs about 1 s of the demo's 10 s sfm stage.
+    """
+    return 1 if cfg.deterministic else cfg.num_threads
+
+
 def _match_sift(cfg: SfmConfig, pycolmap, db_path: Path, work: Path, names: list[str], verify) -> set[tuple[int, int]]:
     """Raw SIFT matches of the :func:`image_pairs` into the database (verified later); returns the pairs."""
     pairs = set(image_pairs(len(names), cfg))
     pairs_path = work / "sift_pairs.txt"
     pairs_path.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in sorted(pairs)), encoding="utf-8")
     match = pycolmap.FeatureMatchingOptions()
-    match.num_threads = cfg.num_threads
+    match.num_threads = matching_threads(cfg)
     match.use_gpu = False
     match.skip_geometric_verification = True  # verified below, together with the flow matches
     imported = pycolmap.ImportedPairingOptions()
