@@ -494,7 +494,8 @@ def matching_threads(cfg: SfmConfig) -> int:
     Threaded, the matcher now and then returns fewer matches for the pairs of one image: on the
     demo's identical keyframes, 1 run in 21 had pairs (17, 18) and (17, 19) with 143 and 169
     matches instead of 313 and 218, and camera centres 1e-3 apart. One thread gave the same
-    matches in every run; it costs about 1 s of the demo's 10 s sfm stage.
+    matches in every run; it costs 2.6 s (5.2 against 2.6 s) on the 8,001 pairs of the
+    127-frame real run (``benchmarks/real_run.md``), whose sfm stage takes 80-90 s.
     """
     return 1 if cfg.deterministic else cfg.num_threads
 
