@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, yaml_problem
 from pipeline.io_utils import write_text
 
 MODELS = {"PINHOLE": 0, "OPENCV": (4, 5, 8), "OPENCV_FISHEYE": (4,)}
@@ -95,7 +95,7 @@ def load_intrinsics(path: str | Path) -> Intrinsics:
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except yaml.YAMLError as exc:
-        raise InputError(f"intrinsics file {path} is not valid YAML: {exc}") from exc
+        raise InputError(f"intrinsics file {path} is not valid YAML: {yaml_problem(exc)}") from exc
     if not isinstance(data, dict):
         raise InputError(f"intrinsics file {path} must be a mapping with keys model, width, height, fx, fy, cx, cy, dist")
     missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy") if k not in data]

@@ -29,7 +29,7 @@ import yaml
 
 from pipeline.ct.config import CtConfig
 from pipeline.dense.config import DenseConfig
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, yaml_problem
 from pipeline.frames.config import FramesConfig
 from pipeline.nav.config import TrackerConfig
 from pipeline.phantom.config import PhantomConfig
@@ -237,7 +237,7 @@ def read_yaml(path: str | Path) -> dict:
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
     except yaml.YAMLError as exc:
-        raise ConfigError(f"config file {path} is not valid YAML: {str(exc).splitlines()[0]}") from exc
+        raise ConfigError(f"config file {path} is not valid YAML: {yaml_problem(exc)}") from exc
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path} must hold a mapping of sections (frames:, sfm:, ...)")
     return data

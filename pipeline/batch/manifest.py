@@ -32,7 +32,7 @@ from typing import Any
 import yaml
 
 from pipeline.config import Config, ConfigError, from_dict, iter_fields, merge, parse_override, to_dict
-from pipeline.errors import InputError
+from pipeline.errors import InputError, yaml_problem
 
 #: keys a case (or the defaults) may hold
 CASE_KEYS = ("name", "video", "frames", "intrinsics", "ct", "mask", "colmap", "ground_truth", "config", "set")
@@ -106,7 +106,7 @@ def _read_manifest(path: Path) -> tuple[dict, dict]:
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except yaml.YAMLError as exc:
-        raise InputError(f"cohort manifest {path} is not valid YAML: {str(exc).splitlines()[0]}") from None
+        raise InputError(f"cohort manifest {path} is not valid YAML: {yaml_problem(exc)}") from None
     if not isinstance(data, dict) or not isinstance(data.get("cases"), list) or not data["cases"]:
         raise InputError(f"cohort manifest {path} needs a 'cases:' list (and optionally 'defaults:'); see docs/batch.md")
     unknown_top = set(data) - {"defaults", "cases"}

@@ -48,6 +48,8 @@ def read_volume(source: Path):
         reader.SetFileNames(files)
         img = reader.Execute()
     else:
+        if source.name.lower().endswith((".nii", ".nii.gz")):
+            _check_nifti_complete(source)
         try:
             img = sitk.ReadImage(str(source))
         except RuntimeError as exc:
@@ -58,6 +60,41 @@ def read_volume(source: Path):
     if img.GetDimension() != 3:
         raise InputError(f"{source} is a {img.GetDimension()}-D image; a 3-D CT volume is needed")
     return sitk.Cast(img, sitk.sitkFloat32)
+
+
+def _check_nifti_complete(path: Path) -> None:
+    """InputError when a NIfTI-1 file holds fewer voxel bytes than its header promises.
+
+    ITK reads a truncated file without complaint and leaves the missing voxels at zero, which
+    the iso-surface then takes for air; a gzip stream that ends early is caught here too.
+    """
+    import gzip
+    import struct
+
+    try:
+        if path.name.lower().endswith(".gz"):
+            with gzip.open(path, "rb") as fh:
+                head = fh.read(352)
+                size = len(head)
+                while chunk := fh.read(1 << 24):
+                    size += len(chunk)
+        else:
+            with open(path, "rb") as fh:
+                head = fh.read(352)
+            size = path.stat().st_size
+    except (OSError, EOFError) as exc:  # gzip.BadGzipFile is an OSError
+        raise InputError(f"CT volume {path} is truncated or corrupt ({exc}); copy the file again") from exc
+    for endian in "<>":
+        if len(head) >= 348 and struct.unpack(endian + "i", head[:4])[0] == 348:
+            dim = struct.unpack(endian + "8h", head[40:56])
+            bitpix = struct.unpack(endian + "h", head[72:74])[0]
+            vox_offset = struct.unpack(endian + "f", head[108:112])[0]
+            n = int(np.prod([max(int(d), 1) for d in dim[1:1 + max(0, min(int(dim[0]), 7))]]))
+            need = int(vox_offset) + n * max(int(bitpix), 8) // 8
+            if size < need:
+                raise InputError(f"CT volume {path} is truncated: {size} bytes of the {need} its header promises; "
+                                 "copy the file again")
+            return
 
 
 _NRRD_TYPES = {

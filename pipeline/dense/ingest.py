@@ -80,19 +80,22 @@ def read_fusion_visibility(path: Path, n: int) -> np.ndarray | None:
 
 def fused_from_ply(ws: ColmapWorkspace, rec, cfg: DenseConfig, timings: dict):
     """The workspace's ``fused.ply`` as (FusedPoints, Cameras, stats)."""
-    from pipeline._o3d import o3d
     from pipeline.dense.mvs import FusedPoints
+    from pipeline.io.ply import read_ply
     from scipy.spatial import cKDTree
 
     t0 = time.perf_counter()
-    pcd = o3d.io.read_point_cloud(str(ws.fused_ply))
-    n = len(pcd.points)
+    hint = "; remove it to fuse the depth maps or run the plane sweep instead"
+    try:  # our reader: Open3D reads a truncated PLY as garbage points
+        ply = read_ply(ws.fused_ply)
+    except InputError as exc:
+        raise InputError(f"{exc}{hint}") from None
+    n = len(ply.vertices)
     if n == 0:
-        raise InputError(f"{ws.fused_ply} holds no points (or is not a PLY point cloud); remove it to fuse the depth "
-                         "maps or run the plane sweep instead")
-    xyz = np.asarray(pcd.points)
-    rgb = (np.asarray(pcd.colors) * 255).round().astype(np.uint8) if pcd.has_colors() else np.full((n, 3), 128, np.uint8)
-    nrm = np.asarray(pcd.normals) if pcd.has_normals() else np.zeros((n, 3))
+        raise InputError(f"{ws.fused_ply} holds no points{hint}")
+    xyz = ply.vertices
+    rgb = ply.colors.astype(np.uint8) if ply.colors is not None else np.full((n, 3), 128, np.uint8)
+    nrm = ply.normals.astype(np.float64) if ply.normals is not None else np.zeros((n, 3))
     vis = read_fusion_visibility(Path(str(ws.fused_ply) + ".vis"), n)
     fused = FusedPoints(xyz, rgb, nrm, vis if vis is not None else np.zeros(n, np.int32), np.full(n, np.nan))
     cams, fx = _cameras(rec, cfg.max_image_size_px)

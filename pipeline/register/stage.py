@@ -67,6 +67,10 @@ def load_cloud(path: Path) -> np.ndarray:
             P = np.load(path)
         except ValueError as exc:
             raise InputError(f"{path} is not a valid .npy array ({exc})") from exc
+    elif path.suffix.lower() == ".ply":  # our reader: Open3D reads a truncated PLY as garbage points
+        from pipeline.io.ply import read_ply
+
+        P = read_ply(path).vertices
     else:
         from pipeline._o3d import o3d
 

@@ -22,8 +22,10 @@ def one_line_error(proc: subprocess.CompletedProcess) -> str:
     """Assert the process failed with exit 2 and one error line without a traceback; return it."""
     assert proc.returncode == 2, f"exit {proc.returncode}\nstdout: {proc.stdout}\nstderr: {proc.stderr}"
     assert "Traceback" not in proc.stderr, proc.stderr
-    errors = [line for line in proc.stderr.splitlines() if line.startswith("endorecon: error:")]
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    errors = [line for line in lines if line.startswith("endorecon: error:")]
     assert len(errors) == 1, proc.stderr
+    assert lines[-1] == errors[0], f"the error runs on over several lines:\n{proc.stderr}"
     return errors[0]
 
 

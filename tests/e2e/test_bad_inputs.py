@@ -154,6 +154,34 @@ def test_ct_volume_without_air(tmp_path):
     assert "noair.nii.gz" in line and "air" in line
 
 
+def test_truncated_ct_volume(tmp_path):
+    import SimpleITK as sitk
+
+    vol = np.full((20, 30, 30), 40, np.int16)
+    vol[5:15, 10:20, 10:20] = -1000
+    img = sitk.GetImageFromArray(vol)
+    img.SetSpacing((0.5, 0.5, 0.5))
+    for name in ("cut.nii.gz", "cut.nii"):
+        full = tmp_path / f"full_{name}"
+        sitk.WriteImage(img, str(full))
+        data = full.read_bytes()
+        (tmp_path / name).write_bytes(data[: len(data) // 2])
+        line = one_line_error(run_cli("ct-mesh", tmp_path / name, "--out", tmp_path / f"ct_{name}"))
+        assert name in line and "truncated" in line
+
+
+def test_truncated_cloud_for_register(tmp_path):
+    from pipeline.io.ply import write_ply
+
+    rng = np.random.default_rng(0)
+    cloud = write_ply(tmp_path / "full.ply", rng.normal(size=(3000, 3)))
+    data = Path(cloud).read_bytes()
+    (tmp_path / "cut.ply").write_bytes(data[:1000])
+    line = one_line_error(run_cli("register", tmp_path / "cut.ply", "--ct", _tube_obj(tmp_path / "tube.obj"),
+                                  "--out", tmp_path / "reg"))
+    assert "cut.ply" in line and "truncated" in line
+
+
 def test_output_folder_not_writable(tmp_path, calib):
     blocker = tmp_path / "a_file"
     blocker.write_text("x")
