@@ -324,9 +324,8 @@ def load_mask_image(path: Path, width: int, height: int) -> np.ndarray:
         raise InputError(f"cannot read mask image {path}; use a PNG/BMP with 0 = invalid")
     if (m.shape[1], m.shape[0]) != (width, height):
         if abs(m.shape[1] / m.shape[0] - width / height) > 0.01:
-            raise InputError(
-                f"mask {path} is {m.shape[1]}x{m.shape[0]} but the frames are {width}x{height} (another aspect ratio)"
-            )
+            raise InputError(f"mask {path} is {m.shape[1]}x{m.shape[0]} but the frames are {width}x{height} "
+                             "(another aspect ratio); pass a mask drawn on a frame of this video")
         m = cv2.resize(m, (width, height), interpolation=cv2.INTER_NEAREST)
     valid = m > 127
     if valid.mean() < 0.01:
@@ -376,7 +375,8 @@ def _score_frames(cfg: FramesConfig, src: FrameSource, mask: Path | None) -> _Fr
             if mask is not None:
                 fixed_mask_src = load_mask_image(Path(mask), width, height)
         elif bgr.shape[:2] != (height, width):
-            raise InputError(f"{src.source}: frame {src.name(i)} is {bgr.shape[1]}x{bgr.shape[0]}, not {width}x{height}")
+            raise InputError(f"{src.source}: frame {src.name(i)} is {bgr.shape[1]}x{bgr.shape[0]}, not {width}x{height}; "
+                             "every frame of a sequence must have one size")
         gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
         small = cv2.resize(gray, output_size(width, height, 480), interpolation=cv2.INTER_AREA)
         m_small = None
