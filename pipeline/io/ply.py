@@ -65,10 +65,16 @@ def _parse_header(fh, path: Path):
         if words[0] == "format":
             fmt = words[1]
         elif words[0] == "element":
+            if len(words) < 3 or not words[2].isdigit():
+                raise InputError(f"{path}: malformed PLY header line {line.decode('ascii', 'replace').strip()!r}")
             elements.append({"name": words[1], "count": int(words[2]), "props": []})
         elif words[0] == "property":
             if not elements:
                 raise InputError(f"{path}: PLY property before any element")
+            types = words[2:4] if words[1:2] == ["list"] else words[1:2]
+            if len(words) < (5 if words[1:2] == ["list"] else 3) or any(t not in _PLY_TYPES for t in types):
+                raise InputError(f"{path}: unsupported PLY property {line.decode('ascii', 'replace').strip()!r}; "
+                                 f"types are {', '.join(sorted(_PLY_TYPES))}")
             if words[1] == "list":
                 elements[-1]["props"].append((words[4], "list", _PLY_TYPES[words[2]], _PLY_TYPES[words[3]]))
             else:

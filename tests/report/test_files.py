@@ -112,6 +112,13 @@ def test_corrupt_ply_raises_input_error(tmp_path):
         read_ply(tmp_path / "no.ply")
     with pytest.raises(InputError, match="not found"):
         read_ply(tmp_path / "missing.ply")
+    head = "ply\nformat ascii 1.0\nelement vertex 1\n"
+    (tmp_path / "half.ply").write_text(head + "property half x\nproperty float y\nproperty float z\nend_header\n1 2 3\n")
+    with pytest.raises(InputError, match="unsupported PLY property 'property half x'"):
+        read_ply(tmp_path / "half.ply")
+    (tmp_path / "nocount.ply").write_text("ply\nformat ascii 1.0\nelement vertex\nend_header\n")
+    with pytest.raises(InputError, match="malformed PLY header"):
+        read_ply(tmp_path / "nocount.ply")
 
 
 def test_vtk_round_trip(tmp_path, tube):
