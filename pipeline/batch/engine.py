@@ -162,6 +162,23 @@ def case_stages(case: Case) -> list[str]:
 
 
 @contextlib.contextmanager
+def environ_kept():
+    """This process's environment as it was, after the block.
+
+    A LocalCluster's nannies apply ``distributed.nanny.pre-spawn-environ`` (by default one
+    OpenMP and BLAS thread) to the process they run in, this one, and leave it there: every
+    process started from it afterwards would inherit one thread (in the test suite the demo
+    after a batch took 144 s instead of 95 s).
+    """
+    saved = dict(os.environ)
+    try:
+        yield
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+
+
+@contextlib.contextmanager
 def open_client(opts: BatchOptions):
     """A Dask client: to ``opts.scheduler``, or to an embedded LocalCluster sized to the machine."""
     import dask
@@ -191,7 +208,7 @@ def open_client(opts: BatchOptions):
         "distributed.worker.daemon": False,  # stages may start their own processes
         "distributed.admin.tick.limit": "60s",  # a stage holding the GIL is not a stuck worker
     }
-    with dask.config.set(settings):
+    with dask.config.set(settings), environ_kept():
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                dashboard_address=":0" if opts.dashboard else None,
                                silence_logs=logging.ERROR)

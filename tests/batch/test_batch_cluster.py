@@ -45,7 +45,7 @@ def cohort(tmp_path_factory):
 def first_batch(cohort, tmp_path_factory):
     from distributed import Client, LocalCluster
 
-    from pipeline.batch.engine import BatchOptions, run_batch
+    from pipeline.batch.engine import BatchOptions, environ_kept, run_batch
     from pipeline.batch.manifest import load_manifest, thread_overrides
     from pipeline.batch.report import write_batch_report
 
@@ -60,7 +60,7 @@ def first_batch(cohort, tmp_path_factory):
                 killed.update(case=msg["case"], pid=msg["pid"])
                 os.kill(msg["pid"], signal.SIGKILL)
 
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+    with environ_kept(), LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
             Client(cluster) as client:
         result = run_batch(load_manifest(cohort, None, thread_overrides(1)), out, opts, on_event=kill_first_dense,
                            client=client)
@@ -114,3 +114,13 @@ def test_second_batch_with_nothing_changed_does_no_stage_work(first_batch, cohor
         after = json.loads((out / c / "run.json").read_text())["stages"]
         assert {s: r.get("finished") for s, r in after.items()} == {s: r.get("finished") for s, r in stages.items()}
     assert "broken" in (proc.stdout + proc.stderr)
+
+
+def test_the_embedded_cluster_leaves_this_process_environment_as_it_was():
+    from pipeline.batch.engine import BatchOptions, open_client
+
+    before = dict(os.environ)
+    with open_client(BatchOptions(workers=1, dashboard=False)) as client:
+        # the workers do get the stage threads
+        assert client.run(lambda: os.environ.get("OMP_NUM_THREADS")) == {w: "1" for w in client.scheduler_info()["workers"]}
+    assert dict(os.environ) == before
