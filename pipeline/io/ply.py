@@ -71,11 +71,12 @@ def _parse_header(fh, path: Path):
         elif words[0] == "property":
             if not elements:
                 raise InputError(f"{path}: PLY property before any element")
-            types = words[2:4] if words[1:2] == ["list"] else words[1:2]
-            if len(words) < (5 if words[1:2] == ["list"] else 3) or any(t not in _PLY_TYPES for t in types):
+            is_list = words[1:2] == ["list"]
+            types = words[2:4] if is_list else words[1:2]
+            if len(words) < (5 if is_list else 3) or any(t not in _PLY_TYPES for t in types):
                 raise InputError(f"{path}: unsupported PLY property {line.decode('ascii', 'replace').strip()!r}; "
                                  f"types are {', '.join(sorted(_PLY_TYPES))}")
-            if words[1] == "list":
+            if is_list:
                 elements[-1]["props"].append((words[4], "list", _PLY_TYPES[words[2]], _PLY_TYPES[words[3]]))
             else:
                 elements[-1]["props"].append((words[2], "scalar", _PLY_TYPES[words[1]], None))

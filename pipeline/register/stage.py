@@ -76,7 +76,7 @@ def load_cloud(path: Path) -> np.ndarray:
 
         pcd = o3d.io.read_point_cloud(str(path))
         P = np.asarray(pcd.points)
-        if len(P) == 0 and path.suffix.lower() in (".ply", ".obj", ".stl", ".off"):
+        if len(P) == 0 and path.suffix.lower() in (".obj", ".stl", ".off"):
             P = np.asarray(o3d.io.read_triangle_mesh(str(path)).vertices)
     P = np.asarray(P, dtype=np.float64)
     if P.ndim != 2 or P.shape[1] != 3:
