@@ -195,6 +195,20 @@ class RegisterConfig:
     """Prior: largest scale factor between the prior and the truth (>= 1)."""
 
     # --- fine stage ----------------------------------------------------------------------------
+    fit_min_tri_angle_deg: float = 0.0
+    """Fit only the dense points triangulated under at least this angle (degrees; the dense
+    stage's ``tri_angle_deg``, the widest angle between the rays that agree on a point; 0 = every
+    point). A narrow angle turns the SfM's relative pose errors into large depth errors, which
+    bend the cloud; but the narrow-angle points are also the far wall down the lumen, which fixes
+    the slide and roll. Off by default: at 8 deg the realistic real-airway phantom's camera
+    centres end 0.46 mm from the truth instead of 2.98, the demo anatomy's 0.28 instead of 0.14
+    and flagged (``benchmarks/phantom_accuracy.md``). Every point is still mapped and reported;
+    clouds without the scalar (other PLYs, .npy, PCD) are fitted whole."""
+
+    fit_min_fraction: float = 0.2
+    """``fit_min_tri_angle_deg`` applies only when it leaves at least this fraction of the
+    cloud; otherwise every point is fitted."""
+
     fine_points: int = 20000
     """Cloud points of the fine stage before the full-resolution iterations (0 = all)."""
 

@@ -61,7 +61,14 @@ class FragmentInput:
 
 def load_cloud(path: Path) -> np.ndarray:
     """Points (N,3) of a PLY/PCD/XYZ/PTS point cloud (or the vertices of a mesh PLY), or a .npy."""
+    return read_cloud(path)[0]
+
+
+def read_cloud(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """(points (N,3), per-point scalars of a PLY cloud, e.g. the dense stage's ``tri_angle_deg``;
+    empty for other formats) of :func:`load_cloud`'s files, rows with NaN/inf coordinates dropped."""
     path = require_file(path, "cloud")
+    scalars: dict[str, np.ndarray] = {}
     if path.suffix.lower() == ".npy":
         try:
             P = np.load(path)
@@ -70,7 +77,8 @@ def load_cloud(path: Path) -> np.ndarray:
     elif path.suffix.lower() == ".ply":  # our reader: Open3D reads a truncated PLY as garbage points
         from pipeline.io.ply import read_ply
 
-        P = read_ply(path).vertices
+        ply = read_ply(path)
+        P, scalars = ply.vertices, dict(ply.scalars or {})
     else:
         from pipeline._o3d import o3d
 
@@ -86,7 +94,21 @@ def load_cloud(path: Path) -> np.ndarray:
         raise InputError(f"{path} has {int(finite.sum())} finite points; at least 10 are needed (is the reconstruction empty?)")
     if not finite.all():
         log.warning("%s: dropping %d points with NaN/inf coordinates", path, int((~finite).sum()))
-    return P[finite]
+    scalars = {k: np.asarray(v)[finite] for k, v in scalars.items() if np.shape(v)[:1] == (len(P),)}
+    return P[finite], scalars
+
+
+def fit_selection(scalars: dict[str, np.ndarray], n_points: int, cfg: RegisterConfig) -> np.ndarray | None:
+    """Mask of the points the fit uses, or None for all: those the dense stage triangulated
+    under at least ``cfg.fit_min_tri_angle_deg`` (its ``tri_angle_deg`` scalar), when at least
+    ``cfg.fit_min_fraction`` of the cloud is left. A cloud without the scalar is used whole."""
+    angle = scalars.get("tri_angle_deg")
+    if cfg.fit_min_tri_angle_deg <= 0 or angle is None or len(angle) != n_points:
+        return None
+    keep = np.asarray(angle, np.float64) >= cfg.fit_min_tri_angle_deg
+    if keep.all() or keep.mean() < cfg.fit_min_fraction or keep.sum() < 10:
+        return None
+    return keep
 
 
 def load_transform(path: Path) -> np.ndarray:
@@ -205,7 +227,7 @@ def run(
     time-neighbouring fragments (:func:`placement_checks`).
     """
     t0 = time.perf_counter()
-    P, V, F, C, T_init, init_kind = _load_inputs(cfg, cloud, ct_mesh, units, cameras, init, landmarks)
+    P, scalars, V, F, C, T_init, init_kind = _load_inputs(cfg, cloud, ct_mesh, units, cameras, init, landmarks)
     from pipeline.register.tree import build_tree
 
     tree = build_tree(V, F)
@@ -216,7 +238,8 @@ def run(
 
         target = mt.Target.from_mesh(V, F, tree, seed=cfg.seed)  # prepared once for every fragment
     out_dir = Path(out_dir)
-    reg, data, aligned_path, reg_path = _register_one(cfg, P, C, V, F, tree, target, T_init, out_dir)
+    reg, data, aligned_path, reg_path = _register_one(cfg, P, C, V, F, tree, target, T_init, out_dir,
+                                                      fit=fit_selection(scalars, len(P), cfg))
     reg.timings["load"] = t_load
     data["timings"] = reg.timings
     data.update(cloud=str(cloud), ct_mesh=str(ct_mesh), init=init_kind, n_points=int(len(P)), n_faces=int(len(F)),
@@ -239,13 +262,13 @@ def run(
 
 def _load_inputs(cfg: RegisterConfig, cloud: Path, ct_mesh: Path, units: str, cameras: Path | None,
                  init: Path | None, landmarks: Path | None):
-    """(cloud points, CT vertices mm, faces, camera centres or None, initial transform or None,
-    what the start is: 'automatic', 'transform FILE' or 'landmarks FILE'), with the ct stage's
+    """(cloud points, their PLY scalars, CT vertices mm, faces, camera centres or None, initial
+    transform or None, what the start is: 'automatic', 'transform FILE' or 'landmarks FILE'), with the ct stage's
     unit and sanity checks on the mesh (a mesh in metres is an error, not a failed fit)."""
     from pipeline.ct.mesh_io import load_ct_mesh
     from pipeline.ct.stage import check_units
 
-    P = load_cloud(Path(cloud))
+    P, scalars = read_cloud(Path(cloud))
     V, F = load_ct_mesh(Path(ct_mesh), units)
     for w in check_units(V.max(axis=0) - V.min(axis=0), units, str(ct_mesh)):
         log.warning("%s", w)
@@ -264,7 +287,7 @@ def _load_inputs(cfg: RegisterConfig, cloud: Path, ct_mesh: Path, units: str, ca
         except ValueError as exc:
             raise InputError(f"{landmarks}: {exc} (landmarks must not be collinear)") from exc
         init_kind = f"landmarks {landmarks}"
-    return P, V, F, C, T_init, init_kind
+    return P, scalars, V, F, C, T_init, init_kind
 
 
 def _add_fragments(cfg: RegisterConfig, data: dict, reg: Registration, fragments: list[FragmentInput], V, F, tree,
@@ -285,10 +308,17 @@ def _add_fragments(cfg: RegisterConfig, data: dict, reg: Registration, fragments
 
 
 def _register_one(cfg: RegisterConfig, P: np.ndarray, C: np.ndarray | None, V, F, tree, target, T_init,
-                  out_dir: Path) -> tuple[Registration, dict, Path, Path]:
-    """Register one cloud; write ``out_dir/aligned_cloud.ply`` (and nothing else); return the result."""
-    reg: Registration = register_points(P, tree, V, F, cfg, T_init=T_init, cameras=C, target=target)
+                  out_dir: Path, *, fit: np.ndarray | None = None) -> tuple[Registration, dict, Path, Path]:
+    """Register one cloud, fitted on the points of the mask ``fit`` (None: all; see
+    :func:`fit_selection`); write ``out_dir/aligned_cloud.ply`` of every point (and nothing
+    else); return the result."""
+    P_fit = P if fit is None else P[fit]
+    if fit is not None:
+        log.info("register: fitting the %d of %d points triangulated under >= %g deg", len(P_fit), len(P),
+                 cfg.fit_min_tri_angle_deg)
+    reg: Registration = register_points(P_fit, tree, V, F, cfg, T_init=T_init, cameras=C, target=target)
     data = reg.to_json()
+    data["n_fit_points"] = int(len(P_fit))
     aligned = sv.apply(reg.T_ct_from_cloud, P)
     from pipeline._o3d import o3d
 
@@ -341,7 +371,7 @@ def register_fragments(cfg: RegisterConfig, fragments: list[FragmentInput], V, F
             entries.append(_fragment_summary(f.id, path, None, 0, 0, f.frames, why))
             continue
         try:
-            P = load_cloud(Path(f.cloud))
+            P, scalars = read_cloud(Path(f.cloud))
             C = load_camera_centres(Path(f.cameras)) if f.cameras is not None and Path(f.cameras).is_file() else None
         except InputError as exc:
             log.warning("register: fragment %d not registered: %s", f.id, exc)
@@ -350,7 +380,8 @@ def register_fragments(cfg: RegisterConfig, fragments: list[FragmentInput], V, F
         fcfg, T_init, init_kind = _fragment_prior(cfg, f)
         log.info("register: fragment %d (%d frames, %d points, %s)", f.id, f.frames, len(P),
                  "from its tracker prior" if T_init is not None else "automatic search")
-        reg, data, aligned, reg_path = _register_one(fcfg, P, C, V, F, tree, target, T_init, fdir)
+        reg, data, aligned, reg_path = _register_one(fcfg, P, C, V, F, tree, target, T_init, fdir,
+                                                     fit=fit_selection(scalars, len(P), fcfg))
         data.update(cloud=str(f.cloud), fragment=f.id, n_points=int(len(P)), init=init_kind,
                     cameras=str(f.cameras) if C is not None else None, n_cameras=0 if C is None else int(len(C)))
         if T_init is not None:

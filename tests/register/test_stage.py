@@ -90,3 +90,54 @@ def test_cli_module(tmp_path, tube_scene):
     assert cli.main(args, Config()) == 0
     assert json.loads((tmp_path / "o" / "registration.json").read_text(encoding="utf-8"))["success"]
     assert isinstance(cli.HELP, str) and cli.HELP
+
+
+def test_the_fit_leaves_out_points_triangulated_under_a_narrow_angle(tmp_path, tube_scene):
+    """A dense cloud whose narrow-angle points are bent (their depth errs with the SfM's
+    relative poses) registers on its well-triangulated points; every point is still mapped."""
+    from pipeline.ct.mesh_io import save_mesh_ply
+    from pipeline.io.ply import write_ply
+
+    p = make_problem(tube_scene.tube, 23, n_points=6000, outlier_fraction=0.0)
+    rng = np.random.default_rng(3)
+    narrow = rng.random(len(p.cloud)) < 0.4
+    angle = np.where(narrow, rng.uniform(1.0, 6.0, len(p.cloud)), rng.uniform(8.0, 25.0, len(p.cloud)))
+    # the narrow-angle points of one side pushed 0.8 mm off the wall, in cloud units
+    T = p.T_true
+    x_ct = sv.apply(T, p.cloud)
+    c = x_ct.mean(axis=0)
+    side = (x_ct - c) @ np.linalg.svd(x_ct - c)[2][1] > 0
+    bent = x_ct.copy()
+    radial = x_ct - c
+    radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+    bent[narrow & side] += 0.8 * radial[narrow & side]
+    cloud = write_ply(tmp_path / "cloud.ply", sv.apply(sv.invert_similarity(T), bent), scalars={"tri_angle_deg": angle})
+    mesh = tmp_path / "ct_mesh.ply"
+    save_mesh_ply(mesh, tube_scene.tube.vertices, tube_scene.tube.faces)
+    np.savetxt(tmp_path / "T.txt", T)
+    errs = {}
+    for a in (0.0, 8.0):
+        res = run(RegisterConfig(fit_min_tri_angle_deg=a), cloud=cloud, ct_mesh=mesh, out_dir=tmp_path / f"a{a:g}",
+                  init=tmp_path / "T.txt")
+        data = json.loads(res.registration.read_text(encoding="utf-8"))
+        assert data["n_fit_points"] == (len(p.cloud) if a == 0 else int((~narrow).sum()))
+        from pipeline.io.ply import read_ply
+
+        assert len(read_ply(res.aligned_cloud).vertices) == len(p.cloud)
+        good = ~narrow
+        errs[a] = float(np.sqrt(np.mean(np.sum((sv.apply(res.T_ct_from_cloud, p.truth_cloud[good])
+                                                - p.truth_ct[good]) ** 2, axis=1))))
+    print(errs)
+    assert errs[8.0] < 0.05 and errs[0.0] > 3 * errs[8.0]
+
+
+def test_fit_selection_keeps_the_whole_cloud_without_angles_or_when_too_few_remain():
+    from pipeline.register.stage import fit_selection
+
+    cfg = RegisterConfig(fit_min_tri_angle_deg=8.0, fit_min_fraction=0.2)
+    angle = np.r_[np.full(85, 3.0), np.full(15, 10.0)]
+    assert fit_selection({}, 100, cfg) is None  # no scalar (a user's PLY, .npy)
+    assert fit_selection({"tri_angle_deg": angle}, 100, cfg) is None  # 15 % left < 20 %
+    keep = fit_selection({"tri_angle_deg": angle}, 100, RegisterConfig(fit_min_tri_angle_deg=8.0, fit_min_fraction=0.1))
+    assert keep is not None and keep.sum() == 15 and keep[-15:].all()
+    assert fit_selection({"tri_angle_deg": angle}, 100, RegisterConfig(fit_min_tri_angle_deg=0.0)) is None
