@@ -86,6 +86,23 @@ class SparseModel:
     """(width, height) of the model's camera."""
 
 
+#: COLMAP's pinhole models with polynomial lens distortion: with every distortion coefficient 0
+#: they are pinhole cameras (COLMAP's own undistorter then copies the images and keeps the model;
+#: SIMPLE_RADIAL is the default camera of a user's ``colmap`` SfM)
+_PERSPECTIVE_DISTORTED = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
+
+
+def is_pinhole_camera(cam) -> bool:
+    """Whether a ``pycolmap.Camera`` projects like a pinhole: PINHOLE, SIMPLE_PINHOLE, or a
+    perspective model with every distortion coefficient 0 (fisheye models never)."""
+    if cam.model_name in ("PINHOLE", "SIMPLE_PINHOLE"):
+        return True
+    if cam.model_name not in _PERSPECTIVE_DISTORTED:
+        return False
+    extra = [float(cam.params[i]) for i in cam.extra_params_idxs()]
+    return all(x == 0.0 for x in extra)
+
+
 def load_model(model_dir: Path, frames_dir: Path | None, max_size_px: int, *, images_dir: Path | None = None,
                masks_dir: Path | None = None) -> SparseModel:
     """Read the COLMAP model and the keyframes/masks, resized to ``max_size_px`` (longer side).
@@ -115,8 +132,10 @@ def load_model(model_dir: Path, frames_dir: Path | None, max_size_px: int, *, im
     for image_id in sorted(rec.reg_image_ids(), key=lambda i: rec.image(i).name):
         img = rec.image(image_id)
         cam = rec.cameras[img.camera_id]
-        if cam.model_name not in ("PINHOLE", "SIMPLE_PINHOLE"):
-            raise InputError(f"{model_dir}: camera model {cam.model_name}; the dense stage needs undistorted PINHOLE images")
+        if not is_pinhole_camera(cam):
+            raise InputError(f"{model_dir}: camera model {cam.model_name} with lens distortion; the dense stage needs "
+                             "undistorted images (PINHOLE; run colmap image_undistorter, or pass the sparse workspace "
+                             "with its images/ to undistort them)")
         size = (cam.width, cam.height)
         s = min(1.0, max_size_px / max(cam.width, cam.height)) if max_size_px > 0 else 1.0
         w, h = max(8, int(round(cam.width * s))), max(8, int(round(cam.height * s)))

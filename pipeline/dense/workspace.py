@@ -176,7 +176,10 @@ def depth_map_path(ws: ColmapWorkspace, image_name: str) -> Path:
 
 
 def is_pinhole(rec) -> bool:
-    return all(c.model_name in ("PINHOLE", "SIMPLE_PINHOLE") for c in rec.cameras.values())
+    """Whether every camera of ``rec`` needs no undistortion (:func:`~pipeline.dense.views.is_pinhole_camera`)."""
+    from pipeline.dense.views import is_pinhole_camera
+
+    return all(is_pinhole_camera(c) for c in rec.cameras.values())
 
 
 def undistorted(ws: ColmapWorkspace, rec, work: Path) -> ColmapWorkspace:

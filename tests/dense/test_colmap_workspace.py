@@ -97,6 +97,49 @@ def test_run_on_depth_maps_skips_sfm_and_fuses_an_accurate_cloud(workspace, smal
     assert again.ran == []
 
 
+def test_a_distortion_free_simple_radial_camera_is_a_pinhole(workspace, small_phantom_run, tmp_path):
+    """SIMPLE_RADIAL is COLMAP's default camera; with k = 0 COLMAP's undistorter copies the images
+    and keeps the model, so the dense stage must take it as it is."""
+    import pycolmap
+
+    from pipeline.config import Config
+    from pipeline.orchestrate import Inputs, run_pipeline
+
+    ws = tmp_path / "ws"
+    shutil.copytree(workspace, ws)
+    (ws / "fused.ply").unlink(missing_ok=True)
+    rec = pycolmap.Reconstruction(str(ws / "sparse" / "0"))
+    for cid, cam in list(rec.cameras.items()):
+        fx, fy, cx, cy = cam.params
+        assert cam.model_name == "PINHOLE" and fx == fy
+        rec.cameras[cid] = pycolmap.Camera(model="SIMPLE_RADIAL", width=cam.width, height=cam.height,
+                                           params=[fx, cx, cy, 0.0], camera_id=cid)
+    rec.write(str(ws / "sparse" / "0"))
+    cfg = Config()
+    cfg.report.png_views = 1
+    out = tmp_path / "run"
+    run_pipeline(cfg, Inputs(), out, colmap=ws)
+    dense = json.loads((out / "dense" / "dense.json").read_text(encoding="utf-8"))
+    assert dense["backend"] == "colmap_depth_maps_geometric"
+    assert _cloud_vs_truth(out, small_phantom_run / "ph")["median_distance_mm"] <= 0.03
+
+
+def test_is_pinhole_camera_by_model_and_distortion():
+    import pycolmap
+
+    from pipeline.dense.views import is_pinhole_camera
+
+    def cam(model, params):
+        return pycolmap.Camera(model=model, width=320, height=256, params=params)
+
+    assert is_pinhole_camera(cam("PINHOLE", [100, 101, 160, 128]))
+    assert is_pinhole_camera(cam("SIMPLE_RADIAL", [100, 160, 128, 0.0]))
+    assert not is_pinhole_camera(cam("SIMPLE_RADIAL", [100, 160, 128, 0.01]))
+    assert is_pinhole_camera(cam("OPENCV", [100, 101, 160, 128, 0, 0, 0, 0]))
+    assert not is_pinhole_camera(cam("OPENCV", [100, 101, 160, 128, 0, 0, 1e-4, 0]))
+    assert not is_pinhole_camera(cam("OPENCV_FISHEYE", [100, 101, 160, 128, 0, 0, 0, 0]))  # equidistant, not pinhole
+
+
 def test_run_on_fused_ply_keeps_the_users_cloud(workspace, small_phantom_run, tmp_path):
     from pipeline._o3d import o3d
     from pipeline.dense.evaluate import seen_surface_points
