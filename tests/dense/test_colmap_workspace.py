@@ -162,9 +162,19 @@ def test_run_on_fused_ply_keeps_the_users_cloud(workspace, small_phantom_run, tm
 
 
 def test_run_on_images_only_runs_the_plane_sweep(workspace, small_phantom_run, tmp_path):
+    import pycolmap
+
     ws = tmp_path / "ws"
     shutil.copytree(workspace, ws)
     shutil.rmtree(ws / "stereo")
+    # as COLMAP 3.x writes a text model: cameras, images, points3D .txt (no rigs, no frames)
+    model = ws / "sparse" / "0"
+    rec = pycolmap.Reconstruction(str(model))
+    for f in model.iterdir():
+        f.unlink()
+    rec.write_text(str(model))
+    for f in ("rigs.txt", "frames.txt"):
+        (model / f).unlink(missing_ok=True)
     out = tmp_path / "run"
     # the model folder itself is enough: the images are found beside sparse/
     assert main(["-q", "run", "--colmap", str(ws / "sparse" / "0"), "--out", str(out), "--set", "dense.preset=fast",
