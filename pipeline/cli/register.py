@@ -23,7 +23,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--landmarks", type=Path, default=None, metavar="FILE",
                    help="paired landmarks, rows 'x y z X Y Z' (cloud, CT mm); >= 3 pairs")
     p.add_argument("--cameras", type=Path, default=None, metavar="FILE",
-                   help="camera centres in the cloud's frame: the sfm stage's cameras.json or N x 3 text; "
+                   help="camera centres in the cloud's frame: the sfm stage's cameras.json, a COLMAP model "
+                        "folder (sparse/0) or N x 3 text; "
                         "enables the camera search and the free-space checks")
     p.add_argument("--init-tolerance", default=None, metavar="15mm,30deg,2x",
                    help="how far the truth may be from --init / --landmarks (register.init_tolerance_*); "

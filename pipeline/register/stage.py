@@ -158,8 +158,12 @@ def load_landmarks(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def load_camera_centres(path: Path) -> np.ndarray:
-    """Camera centres (K,3) in the cloud's frame: the sfm stage's ``cameras.json`` or a text
-    file of N x 3 numbers (comma or space separated, '#' comments)."""
+    """Camera centres (K,3) in the cloud's frame: the sfm stage's ``cameras.json``, a COLMAP
+    model folder (``sparse/0``: the registered images' projection centres) or a text file of
+    N x 3 numbers (comma or space separated, '#' comments)."""
+    path = Path(path)
+    if path.is_dir():
+        return _colmap_camera_centres(path)
     path = require_file(path, "camera centres")
     if path.suffix.lower() == ".json":
         from pipeline.report.stage import load_cameras
@@ -175,6 +179,13 @@ def load_camera_centres(path: Path) -> np.ndarray:
     if C.ndim != 2 or C.shape[1] != 3 or len(C) == 0 or not np.isfinite(C).all():
         raise InputError(f"{path}: expected N x 3 finite camera centres (cloud frame), got shape {C.shape}")
     return C
+
+
+def _colmap_camera_centres(folder: Path) -> np.ndarray:
+    from pipeline.dense.workspace import find_workspace, read_model
+
+    rec = read_model(find_workspace(folder))  # one-line errors that name the folder
+    return np.array([rec.image(i).projection_center() for i in sorted(rec.reg_image_ids())], np.float64)
 
 
 def parse_tolerance(text: str) -> tuple[float, float, float]:

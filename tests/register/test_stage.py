@@ -141,3 +141,32 @@ def test_fit_selection_keeps_the_whole_cloud_without_angles_or_when_too_few_rema
     keep = fit_selection({"tri_angle_deg": angle}, 100, RegisterConfig(fit_min_tri_angle_deg=8.0, fit_min_fraction=0.1))
     assert keep is not None and keep.sum() == 15 and keep[-15:].all()
     assert fit_selection({"tri_angle_deg": angle}, 100, RegisterConfig(fit_min_tri_angle_deg=0.0)) is None
+
+
+def test_camera_centres_from_a_colmap_model_folder(tmp_path):
+    """``--cameras sparse/0``: the registered images' projection centres of a COLMAP model (here
+    a COLMAP 3.x text model written by hand: centre = -R^T t)."""
+    from pipeline.register.stage import load_camera_centres
+
+    rng = np.random.default_rng(0)
+    model = tmp_path / "sparse" / "0"
+    model.mkdir(parents=True)
+    (model / "cameras.txt").write_text("1 PINHOLE 320 256 100 100 160 128\n")
+    (model / "points3D.txt").write_text("")
+    lines, centres = [], []
+    for k in range(1, 6):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        t = rng.normal(size=3)
+        w, x, y, z = q
+        R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+        centres.append(-R.T @ t)
+        lines += [f"{k} {w} {x} {y} {z} {t[0]} {t[1]} {t[2]} 1 {k:05d}.png", ""]
+    (model / "images.txt").write_text("\n".join(lines) + "\n")
+    np.testing.assert_allclose(load_camera_centres(model), np.array(centres), atol=1e-9)
+    np.testing.assert_allclose(load_camera_centres(tmp_path), np.array(centres), atol=1e-9)  # the workspace
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="no model found"):
+        load_camera_centres(tmp_path / "empty")
