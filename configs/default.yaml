@@ -592,6 +592,14 @@ ct:
   # 'auto': a volume whose values are all >= 0 is taken as stored HU + 1024 (common for
   # unsigned scanners) and the threshold is shifted, with a warning; 'none': use values as HU.
   hu_offset: auto
+  # What a CT volume's values are: 'hu' (intensities, the wall is the ``threshold_hu``
+  # iso-surface), 'label' (a segmentation label map, e.g. exported from 3D Slicer: the airway is
+  # the voxels of ``label``) or 'auto' (a label map when the volume holds at most 16 distinct
+  # non-negative integers, 0 among them; else HU).
+  volume_kind: auto
+  # The airway's label in a label map; None = the one non-zero label (a map with several
+  # labels needs it).
+  label: null
   # Physical point (x, y, z in mm, the image's frame) inside the airway; None = choose the
   # largest air region that is not the outside of the body.
   seed_point_mm: null

@@ -227,10 +227,75 @@ def airway_component(air: np.ndarray, seed_index: tuple[int, int, int] | None, m
     return best3d, "largest inner air region"
 
 
+#: most distinct values a label map holds under ``volume_kind`` 'auto' (a CT has thousands)
+MAX_AUTO_LABELS = 16
+
+#: the intensities a label map is given for extraction: lumen air, everything else tissue;
+#: the wall is then the iso-surface halfway between (the 0.5 level of the label's mask)
+LABEL_AIR, LABEL_TISSUE = -1000.0, 0.0
+
+#: Gaussian smoothing (voxels) of a label map's mask before its wall is extracted
+LABEL_SMOOTHING_VOXELS = 1.0
+
+
+def label_values(img) -> np.ndarray | None:
+    """The sorted distinct values of ``img`` when it looks like a label map (at most
+    :data:`MAX_AUTO_LABELS` non-negative integers, 0 among them), else None."""
+    import SimpleITK as sitk
+
+    vol = sitk.GetArrayViewFromImage(img)
+    sample = vol.ravel()[:: max(1, vol.size // 2_000_000)]  # a CT shows its many values in any sample
+    if len(np.unique(sample)) > MAX_AUTO_LABELS:
+        return None
+    vals = np.unique(vol)
+    if len(vals) > MAX_AUTO_LABELS or vals[0] != 0 or not np.all(np.floor(vals) == vals):
+        return None
+    return vals
+
+
+def label_map_as_hu(img, volume_kind: str = "auto", label: int | None = None):
+    """``(image, info)``: a segmentation label map turned into air (:data:`LABEL_AIR`) in the
+    airway's label and tissue elsewhere, with ``info`` {'labels', 'label'}; an intensity
+    volume as it is, with ``info`` None. See ``CtConfig.volume_kind``."""
+    import SimpleITK as sitk
+
+    if volume_kind not in ("auto", "hu", "label"):
+        raise InputError(f"ct.volume_kind {volume_kind!r}: use auto, hu or label")
+    if volume_kind == "hu":
+        return img, None
+    vals = label_values(img)
+    if vals is None:
+        if volume_kind == "label":
+            raise InputError("ct.volume_kind is 'label' but the volume is no label map (more than "
+                             f"{MAX_AUTO_LABELS} distinct values, negative or non-integer ones); use --set ct.volume_kind=hu")
+        return img, None
+    nonzero = [int(v) for v in vals if v != 0]
+    if label is None:
+        if len(nonzero) != 1:
+            raise InputError(f"the volume looks like a label map with labels {', '.join(map(str, nonzero)) or 'none but 0'}; "
+                             "pass --set ct.label=K (the airway's label), or --set ct.volume_kind=hu if it is a CT")
+        label = nonzero[0]
+    elif int(label) not in nonzero:
+        raise InputError(f"ct.label {label} is not in the label map (labels {', '.join(map(str, nonzero))})")
+    from scipy import ndimage
+
+    vol = sitk.GetArrayViewFromImage(img)
+    # a voxel mask's boundary is a staircase of voxel faces, on which the ICP jitters from step to
+    # step; smoothed by one voxel its 0.5 level is a smooth surface (moved ~sigma^2 / (2 r) inwards
+    # on a lumen of radius r: 0.025 mm at 0.5 mm voxels and r = 5 mm)
+    inside = ndimage.gaussian_filter((vol == label).astype(np.float32), sigma=LABEL_SMOOTHING_VOXELS, mode="nearest")
+    out = sitk.GetImageFromArray((LABEL_TISSUE + inside * (LABEL_AIR - LABEL_TISSUE)).astype(np.float32))
+    out.CopyInformation(img)
+    return out, {"labels": nonzero, "label": int(label)}
+
+
 def extract_airway(img, *, threshold_hu: float, hu_offset: str = "auto", seed_point_mm=None,
-                   min_air_voxels: int = 50, smoothing_iterations: int = 10, target_triangles: int = 0):
+                   min_air_voxels: int = 50, smoothing_iterations: int = 10, target_triangles: int = 0,
+                   whole_air: bool = False):
     """Airway wall of a CT image as ``(vertices_mm, faces, info, warnings)``.
 
+    ``whole_air``: every air voxel is the airway (a label map, :func:`label_map_as_hu`): no
+    component is chosen and nothing is taken for the outside of the body.
     The winding is not oriented yet: clean the mesh, then call :func:`orient_into_air`.
     """
     import SimpleITK as sitk
@@ -255,7 +320,10 @@ def extract_airway(img, *, threshold_hu: float, hu_offset: str = "auto", seed_po
         if not all(0 <= ijk[d] < img.GetSize()[d] for d in range(3)):
             raise InputError(f"seed point {seed_point_mm} mm lies outside the CT volume")
         seed_index = (ijk[2], ijk[1], ijk[0])
-    mask, how = airway_component(air, seed_index, min_air_voxels)
+    if whole_air:
+        mask, how = air, "label map"
+    else:
+        mask, how = airway_component(air, seed_index, min_air_voxels)
     # the chosen component keeps its intensities; everything else is raised to at least just
     # above the threshold, so that only this component's wall is extracted (sub-voxel where it
     # borders tissue, a cut where it touches other air, e.g. at the nostrils)

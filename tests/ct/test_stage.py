@@ -205,3 +205,63 @@ def test_phantom_ct_volume(tmp_path):
     tri = a.vertices_mm[a.faces[q.faces[on_wall]]]
     n_ref = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # the phantom's normals point into the lumen
     assert np.mean(np.sum(N[on_wall] * n_ref, axis=1) > 0) > 0.99
+
+
+def _tube_labels(shape=(60, 48, 48), spacing=(1.0, 0.8, 0.8), with_body=False):
+    """A segmentation label map of :func:`tube_volume`'s anatomy: 1 in the lumen (r < 8 mm),
+    optionally 2 in the body wall (8-16 mm), 0 elsewhere."""
+    nz, ny, nx = shape
+    sz, sy, sx = spacing
+    _, y, x = np.meshgrid(np.arange(nz) * sz, (np.arange(ny) - (ny - 1) / 2) * sy, (np.arange(nx) - (nx - 1) / 2) * sx, indexing="ij")
+    r = np.hypot(x, y)
+    lab = np.where(r < 8.0, 1, 0).astype(np.uint8)
+    if with_body:
+        lab[(r >= 8.0) & (r < 16.0)] = 2
+    return lab, (sx, sy, sz), r
+
+
+def test_a_segmentation_label_map_gives_the_airway_wall(tmp_path):
+    """A label map (as 3D Slicer exports a segmentation) is no CT: the airway is its label,
+    the wall the label's boundary, normals into the lumen."""
+    lab, spacing, _ = _tube_labels()
+    _write_image(tmp_path / "seg.nii.gz", lab, spacing, origin=(0.0, 0.0, 0.0))
+    res = run(CtConfig(smoothing_iterations=0), source=tmp_path / "seg.nii.gz", out_dir=tmp_path / "out")
+    V, F, N = _read_ply(res.mesh)
+    ny, nx = lab.shape[1:]
+    c = np.array([(nx - 1) / 2 * spacing[0], (ny - 1) / 2 * spacing[1]])
+    radial = np.c_[V[:, :2] - c, np.zeros(len(V))]
+    r = np.linalg.norm(radial, axis=1)
+    mid = np.abs(V[:, 2] - lab.shape[0] * spacing[2] / 2) < 15
+    assert np.all(r < 9.0), "only the label's boundary: no cut caps at the ends, nothing else"
+    assert abs(np.median(r[mid]) - 8.0) < 0.3  # the 0.5 level of the mask, within a voxel's staircase
+    assert np.mean(np.sum(N[mid] * -radial[mid], axis=1) > 0) > 0.99
+    info = json.loads(res.summary.read_text(encoding="utf-8"))
+    assert info["volume"]["label_map"] == {"labels": [1], "label": 1}
+
+
+def test_a_label_map_with_several_labels_needs_the_airways(tmp_path, capsys):
+    from pipeline.cli import main
+
+    lab, spacing, _ = _tube_labels(with_body=True)
+    _write_image(tmp_path / "seg.nrrd", lab, spacing)
+    assert main(["ct", str(tmp_path / "seg.nrrd"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "seg.nrrd" in err[0] and "labels 1, 2" in err[0] and "ct.label" in err[0]
+    res = run(CtConfig(label=1, smoothing_iterations=0), source=tmp_path / "seg.nrrd", out_dir=tmp_path / "o1")
+    V, _, _ = _read_ply(res.mesh)
+    ny, nx = lab.shape[1:]
+    r = np.hypot(V[:, 0] - 10.0 - (nx - 1) / 2 * spacing[0], V[:, 1] + 20.0 - (ny - 1) / 2 * spacing[1])
+    assert np.all(r < 9.0)
+    with pytest.raises(InputError, match="ct.label 3 is not in the label map"):
+        run(CtConfig(label=3), source=tmp_path / "seg.nrrd", out_dir=tmp_path / "o3")
+
+
+def test_a_ct_is_not_taken_for_a_label_map():
+    import SimpleITK as sitk
+
+    from pipeline.ct.volume import label_values
+
+    hu, _ = tube_volume()
+    assert label_values(sitk.GetImageFromArray(hu)) is None
+    assert label_values(sitk.GetImageFromArray((hu + 1024).astype(np.uint16))) is None  # stored as HU + 1024
+    assert list(label_values(sitk.GetImageFromArray(_tube_labels()[0]))) == [0, 1]
