@@ -194,7 +194,7 @@ class RegisterConfig:
     init_tolerance_scale: float = 2.0
     """Prior: largest scale factor between the prior and the truth (>= 1)."""
 
-    # --- fine stage ----------------------------------------------------------------------------
+    # --- which points are fitted ---------------------------------------------------------------
     fit_min_tri_angle_deg: float = 0.0
     """Fit only the dense points triangulated under at least this angle (degrees; the dense
     stage's ``tri_angle_deg``, the widest angle between the rays that agree on a point; 0 = every
@@ -209,6 +209,7 @@ class RegisterConfig:
     """``fit_min_tri_angle_deg`` applies only when it leaves at least this fraction of the
     cloud; otherwise every point is fitted."""
 
+    # --- fine stage ----------------------------------------------------------------------------
     fine_points: int = 20000
     """Cloud points of the fine stage before the full-resolution iterations (0 = all)."""
 
