@@ -11,7 +11,7 @@ import numpy as np
 from pipeline.ct.clean import clean_mesh
 from pipeline.ct.config import CtConfig
 from pipeline.ct.mesh_io import UNIT_TO_MM, load_ct_mesh, mesh_suffix, save_mesh_ply
-from pipeline.ct.volume import LABEL_AIR, LABEL_TISSUE, extract_airway, is_volume, label_map_as_hu, orient_into_air, read_volume
+from pipeline.ct.volume import LABEL_LEVEL, extract_airway, is_volume, label_map_as_hu, orient_into_air, read_volume
 from pipeline.errors import InputError
 from pipeline.io.mesh import check_units
 from pipeline.io_utils import atomic_path, write_json
@@ -82,7 +82,7 @@ def run(cfg: CtConfig, *, source: Path | list[Path], out_dir: Path) -> CtResult:
                 log.info("CT volume %s is a label map (labels %s): the airway is label %d", sources[0].name,
                          label_info["labels"], label_info["label"])
             V, F, info, warnings = extract_airway(
-                img, threshold_hu=(LABEL_AIR + LABEL_TISSUE) / 2 if label_info else cfg.threshold_hu,
+                img, threshold_hu=LABEL_LEVEL if label_info else cfg.threshold_hu,
                 hu_offset="none" if label_info else cfg.hu_offset, seed_point_mm=cfg.seed_point_mm,
                 min_air_voxels=cfg.min_air_voxels, smoothing_iterations=cfg.smoothing_iterations,
                 target_triangles=cfg.target_triangles, whole_air=label_info is not None,

@@ -233,6 +233,7 @@ MAX_AUTO_LABELS = 16
 #: the intensities a label map is given for extraction: lumen air, everything else tissue;
 #: the wall is then the iso-surface halfway between (the 0.5 level of the label's mask)
 LABEL_AIR, LABEL_TISSUE = -1000.0, 0.0
+LABEL_LEVEL = (LABEL_AIR + LABEL_TISSUE) / 2
 
 #: Gaussian smoothing (voxels) of a label map's mask before its wall is extracted
 LABEL_SMOOTHING_VOXELS = 1.0

@@ -19,6 +19,16 @@ from pipeline.io_utils import atomic_path
 _MAX_HEADER = 64
 
 
+#: the files of a COLMAP model folder, binary or text (COLMAP 3.x: no rigs, no frames)
+MODEL_FILES = (("cameras.bin", "images.bin", "points3D.bin"), ("cameras.txt", "images.txt", "points3D.txt"))
+
+
+def is_model_dir(d: Path) -> bool:
+    """Whether ``d`` is a COLMAP model folder (every file of :data:`MODEL_FILES`' binary or text set)."""
+    d = Path(d)
+    return d.is_dir() and any(all((d / f).is_file() for f in names) for names in MODEL_FILES)
+
+
 def read_colmap_array(path: str | os.PathLike) -> np.ndarray:
     """Read a COLMAP array file -> float32 (H, W) for one channel, else (H, W, C).
 

@@ -15,6 +15,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from pipeline.dense.colmap_io import is_model_dir
 from pipeline.errors import InputError
 
 
@@ -115,8 +116,9 @@ def load_model(model_dir: Path, frames_dir: Path | None, max_size_px: int, *, im
     model_dir = Path(model_dir)
     images_dir = Path(images_dir) if images_dir is not None else Path(frames_dir) / "images"
     masks_dir = Path(masks_dir) if masks_dir is not None else (Path(frames_dir) / "masks" if frames_dir else None)
-    if not ((model_dir / "images.bin").is_file() or (model_dir / "images.txt").is_file()):
-        raise InputError(f"{model_dir} holds no COLMAP model (images.bin or images.txt); run the sfm stage first")
+    if not is_model_dir(model_dir):
+        raise InputError(f"{model_dir} holds no COLMAP model (cameras, images, points3D .bin or .txt); run the sfm "
+                         "stage first")
     rec = pycolmap.Reconstruction(str(model_dir))
     ids = list(rec.points3D.keys())
     points = np.array([rec.points3D[i].xyz for i in ids], np.float64).reshape(-1, 3)

@@ -18,13 +18,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from pipeline.dense.colmap_io import is_model_dir
 from pipeline.errors import InputError
 from pipeline.io_utils import atomic_dir, atomic_path, write_json
 from pipeline.log import get_logger
 
 log = get_logger(__name__)
 
-_MODEL_FILES = (("cameras.bin", "images.bin", "points3D.bin"), ("cameras.txt", "images.txt", "points3D.txt"))
 _IMAGE_EXT = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
@@ -45,10 +45,6 @@ class ColmapWorkspace:
     """'geometric' (preferred) or 'photometric'."""
 
 
-def _is_model(d: Path) -> bool:
-    return d.is_dir() and any(all((d / f).is_file() for f in names) for names in _MODEL_FILES)
-
-
 def _num_images(d: Path) -> int:
     import pycolmap
 
@@ -67,14 +63,14 @@ def find_workspace(path: str | Path) -> ColmapWorkspace:
     root = Path(path)
     if not root.is_dir():
         raise InputError(f"COLMAP workspace {root} not found (or not a folder); pass the folder that holds sparse/")
-    if _is_model(root):
+    if is_model_dir(root):
         model = root
-    elif _is_model(root / "sparse" / "0"):
+    elif is_model_dir(root / "sparse" / "0"):
         model = root / "sparse" / "0"
-    elif _is_model(root / "sparse"):
+    elif is_model_dir(root / "sparse"):
         model = root / "sparse"
     else:
-        subs = sorted(d for d in (root / "sparse").glob("*") if _is_model(d)) if (root / "sparse").is_dir() else []
+        subs = sorted(d for d in (root / "sparse").glob("*") if is_model_dir(d)) if (root / "sparse").is_dir() else []
         if not subs:
             raise InputError(
                 f"COLMAP workspace {root}: no model found (expected sparse/0/, sparse/ or the folder itself holding "
